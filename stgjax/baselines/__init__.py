@@ -1,0 +1,1 @@
+"""Baseline planners scored against STG."""

@@ -1,0 +1,136 @@
+"""Scores and feasibility of a trajectory (paper §IV-C; DESIGN.md §choices 5-6).
+
+The same functions score STG, MFP and the SUMO SL2015 trajectory, so the
+planners are compared on identical terms.
+
+Feasibility: no collision (the ego's and a valid actor's rectangles, centred
+on their positions, overlap in (s, d) at some k >= 1) and every step k -> k+1
+kinematically allowed: the speed in the reachable window of
+``graph.longitudinal_window`` (Routine 1's window intersected with its
+acceleration limits; a ride at the full allowed rate towards a window it
+cannot yet reach counts as allowed), |lateral acceleration| <= Routine 1's
+d_ddot_max and d within the road bounds, with ``PlannerConfig.tolerance``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from stgjax import behavior, graph, potentials
+from stgjax.types import Metrics, PlannerConfig, Scenario
+
+
+def kinematics(
+    positions: jax.Array, scenario: Scenario, dt: float
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Velocities, accelerations and jerks by backward finite differences.
+
+    They start from the ego's initial velocity and acceleration, so a plan
+    that begins with a jump pays for it.
+
+    Args:
+      positions: (N+1, 2) (s, d) [m].
+
+    Returns:
+      (velocities, accelerations, jerk), each (N+1, 2); row 0 holds the
+      initial velocity, the initial acceleration and zero jerk.
+    """
+    vel = jnp.concatenate([scenario.ego[None, 2:], jnp.diff(positions, axis=0) / dt])
+    acc = jnp.concatenate([scenario.ego_accel[None], jnp.diff(vel, axis=0) / dt])
+    jerk = jnp.concatenate([jnp.zeros((1, 2)), jnp.diff(acc, axis=0) / dt])
+    return vel, acc, jerk
+
+
+def collisions(positions: jax.Array, scenario: Scenario) -> jax.Array:
+    """(N,) bool, rectangle overlap with a valid actor at k = 1..N."""
+    delta = jnp.abs(scenario.actors[1:] - positions[1:, None, :])  # (N, A, 2)
+    reach = (scenario.ego_size + scenario.actor_size) / 2  # (A, 2)
+    hit = (delta[..., 0] < reach[:, 0]) & (delta[..., 1] < reach[:, 1])
+    return jnp.any(hit & scenario.actor_valid[1:], axis=-1)
+
+
+def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> jax.Array:
+    """(N,) bool, step k -> k+1 breaks a speed, acceleration or road limit."""
+    vel, acc, _ = kinematics(positions, scenario, cfg.dt)
+    tol = cfg.tolerance
+
+    def step(pos, v, act, spd, val, v_next, a_next, pos_next):
+        c = behavior.constraints_at(pos, act, spd, val, scenario)
+        lo, hi = graph.longitudinal_window(v[0], c, scenario.task, cfg.dt)
+        speed_bad = (v_next[0] < lo - tol.speed) | (v_next[0] > hi + tol.speed)
+        long_bad = (a_next[0] > c.s_ddot_acc_max + tol.accel) | (
+            a_next[0] < -c.s_ddot_dec_max - tol.accel
+        )
+        lat_bad = jnp.abs(a_next[1]) > c.d_ddot_max + tol.accel
+        road_bad = (pos_next[1] < scenario.d_lower - tol.road) | (
+            pos_next[1] > scenario.d_upper + tol.road
+        )
+        return speed_bad | long_bad | lat_bad | road_bad
+
+    return jax.vmap(step)(
+        positions[:-1],
+        vel[:-1],
+        scenario.actors[:-1],
+        scenario.actor_speed[:-1],
+        scenario.actor_valid[:-1],
+        vel[1:],
+        acc[1:],
+        positions[1:],
+    )
+
+
+def is_feasible(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> jax.Array:
+    """() bool: no collision and no kinematic violation over the horizon."""
+    bad = collisions(positions, scenario) | kinematic_violations(positions, scenario, cfg)
+    return ~jnp.any(bad)
+
+
+def min_time_to_collision(positions: jax.Array, scenario: Scenario, dt: float) -> jax.Array:
+    """() smallest gap / closing speed to an actor ahead that overlaps the
+    ego laterally, over k = 0..N [s]; inf when the ego never closes in."""
+    vel, _, _ = kinematics(positions, scenario, dt)
+    delta = scenario.actors - positions[:, None, :]  # (N+1, A, 2)
+    reach = (scenario.ego_size + scenario.actor_size) / 2
+    gap = delta[..., 0] - reach[:, 0]
+    closing = vel[:, None, 0] - scenario.actor_speed
+    ahead = (
+        scenario.actor_valid
+        & (delta[..., 0] > 0)
+        & (jnp.abs(delta[..., 1]) < reach[:, 1])
+        & (closing > 0)
+    )
+    ttc = jnp.where(ahead, jnp.maximum(gap, 0.0) / jnp.where(ahead, closing, 1.0), jnp.inf)
+    return jnp.min(ttc)
+
+
+def evaluate(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> Metrics:
+    """Scores one trajectory; jit- and vmap-compatible.
+
+    Args:
+      positions: (N+1, 2) (s, d) [m], k = 0 the ego's start.
+      scenario: the scenario it was planned in.
+      cfg: supplies dt, the potential constants and the tolerances.
+
+    Returns:
+      ``Metrics``: risk = mean of U_o over k = 1..N; discomfort = mean |J| over
+      k = 1..N [m/s^3]; distance = s_N - s_0 [m]; collision, kinematic_ok,
+      feasible; ttc_min [s]; max |accelerations| [m/s^2] and max |J|.
+    """
+    u_o, _ = potentials.trajectory_potentials(positions, scenario, cfg)
+    _, acc, jerk = kinematics(positions, scenario, cfg.dt)
+    jerk_norm = jnp.linalg.norm(jerk[1:], axis=-1)
+    collision = jnp.any(collisions(positions, scenario))
+    kinematic_ok = ~jnp.any(kinematic_violations(positions, scenario, cfg))
+    return Metrics(
+        risk=jnp.mean(u_o),
+        discomfort=jnp.mean(jerk_norm),
+        distance=positions[-1, 0] - positions[0, 0],
+        collision=collision,
+        kinematic_ok=kinematic_ok,
+        feasible=kinematic_ok & ~collision,
+        ttc_min=min_time_to_collision(positions, scenario, cfg.dt),
+        max_accel_long=jnp.max(jnp.abs(acc[1:, 0])),
+        max_accel_lat=jnp.max(jnp.abs(acc[1:, 1])),
+        max_jerk=jnp.max(jerk_norm),
+    )

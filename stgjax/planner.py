@@ -1,0 +1,317 @@
+"""The online STG planner: rollout, online optimisation, single and batched plans.
+
+``rollout`` unrolls the network over the horizon with ``lax.scan`` (behavioural
+layer -> virtual nodes -> graph -> network -> next state); the loss is U_total
+(eq. 21) of that rollout. ``plan`` optimises the network's weights for one
+scenario with K optax steps inside one jit-compiled function and returns the
+best feasible iterate. ``plan_batch`` runs the same function for a batch,
+split over all local devices with ``shard_map``.
+
+"Online" means there is no training set: each scenario's weights start from the
+same initialisation (the key) and are fitted to that scenario's own rollout.
+Replanning warm-starts from the previous weights (``replan``).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, PartitionSpec
+
+from stgjax import behavior, graph, metrics, potentials
+from stgjax.model import STGNet
+from stgjax.types import Plan, PlannerConfig, Scenario
+
+
+@flax.struct.dataclass
+class Rollout:
+    """One unrolled horizon.
+
+    Attributes:
+      positions: (N+1, 2) [m]; u_o, u_v: (N,) per-step potentials;
+      attention: (N, A); loss: () U_total.
+    """
+
+    positions: jax.Array
+    u_o: jax.Array
+    u_v: jax.Array
+    attention: jax.Array
+    loss: jax.Array
+
+
+def _check_config(cfg: PlannerConfig) -> None:
+    if not isinstance(cfg, PlannerConfig):
+        raise ValueError(f"cfg must be a stgjax.PlannerConfig, got {type(cfg).__name__}")
+
+
+def _check_scenario(scenario: Scenario, cfg: PlannerConfig, batched: bool) -> None:
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"scenario must be a stgjax.Scenario, got {type(scenario).__name__}")
+    if scenario.horizon != cfg.horizon:
+        raise ValueError(
+            f"scenario covers {scenario.horizon} steps but PlannerConfig.horizon="
+            f"{cfg.horizon}: record the scenario for the config's horizon"
+        )
+    if (scenario.ego.ndim == 2) != batched:
+        want = "a batch (leading axis)" if batched else "one scenario (no leading axis)"
+        raise ValueError(f"scenario.ego has shape {scenario.ego.shape}; expected {want}")
+    if not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(scenario)):
+        scenario.validate()
+
+
+def _shift(scenario: Scenario) -> tuple[Scenario, jax.Array]:
+    """Moves the origin of s to the ego (paper §II-B); float32 keeps precision."""
+    s0 = scenario.ego[0]
+    shifted = scenario.replace(
+        ego=scenario.ego.at[0].set(0.0),
+        actors=scenario.actors.at[..., 0].add(-s0),
+        sl2015=scenario.sl2015.at[:, 0].add(-s0),
+    )
+    return shifted, s0
+
+
+def rollout(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Rollout:
+    """Unrolls the network over N steps from the scenario's ego state.
+
+    Args:
+      params: STGNet weights.
+      scenario: one scenario (s measured from the ego is fine and precise).
+      cfg: static configuration.
+
+    Returns:
+      The ``Rollout``: positions k = 0..N, U_o and U_v of k = 1..N, attention,
+      and loss = sum(U_o + U_v) (eq. 21).
+    """
+    net = STGNet(cfg.model)
+
+    def step(state, xs):
+        act, spd, val, act_next, val_next = xs
+        c = behavior.constraints_at(state[:2], act, spd, val, scenario)
+        v_s, v_d = graph.virtual_nodes(state, c, scenario, cfg)
+        g = graph.build_graph(state, act_next, val_next, v_s, v_d, cfg.dt)
+        y, attention = net.apply(params, g, v_s, v_d)
+        vel = (y - state[:2]) / cfg.dt
+        _, s_dot_max = behavior.speed_window(c, scenario.task)
+        u_o, u_v = potentials.step_potentials(
+            y, vel[0], s_dot_max, act_next, val_next, cfg.potential
+        )
+        return jnp.concatenate([y, vel]), (y, u_o, u_v, attention)
+
+    xs = (
+        scenario.actors[:-1],
+        scenario.actor_speed[:-1],
+        scenario.actor_valid[:-1],
+        scenario.actors[1:],
+        scenario.actor_valid[1:],
+    )
+    _, (ys, u_o, u_v, attention) = jax.lax.scan(step, scenario.ego, xs)
+    positions = jnp.concatenate([scenario.ego[None, :2], ys])
+    return Rollout(positions, u_o, u_v, attention, jnp.sum(u_o + u_v))
+
+
+def optimiser(cfg: PlannerConfig) -> optax.GradientTransformation:
+    """Adam on the clipped gradient; steps with a non-finite gradient are skipped."""
+    o = cfg.optimiser
+    return optax.apply_if_finite(
+        optax.chain(optax.clip_by_global_norm(o.clip_norm), optax.adam(o.learning_rate)), 5
+    )
+
+
+def _init(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> tuple[Any, Any]:
+    shifted, _ = _shift(scenario)
+    state = shifted.ego
+    c = behavior.constraints_at(
+        state[:2], shifted.actors[0], shifted.actor_speed[0], shifted.actor_valid[0], shifted
+    )
+    v_s, v_d = graph.virtual_nodes(state, c, shifted, cfg)
+    g = graph.build_graph(state, shifted.actors[1], shifted.actor_valid[1], v_s, v_d, cfg.dt)
+    params = STGNet(cfg.model).init(key, g, v_s, v_d)
+    return params, optimiser(cfg).init(params)
+
+
+def _optimise(params: Any, opt_state: Any, scenario: Scenario, cfg: PlannerConfig) -> Plan:
+    shifted, s0 = _shift(scenario)
+    tx = optimiser(cfg)
+
+    def objective(p):
+        out = rollout(p, shifted, cfg)
+        return out.loss, out
+
+    def candidate(p, out, it):
+        feasible = metrics.is_feasible(out.positions, shifted, cfg)
+        return dict(
+            params=p,
+            positions=out.positions,
+            attention=out.attention,
+            loss=out.loss,
+            feasible=feasible,
+            it=it,
+        )
+
+    def keep_better(new, old):
+        # feasibility first, then the lower loss (NaN never wins)
+        better = (new["feasible"] & ~old["feasible"]) | (
+            (new["feasible"] == old["feasible"]) & (new["loss"] < old["loss"])
+        )
+        return jax.tree.map(lambda a, b: jnp.where(better, a, b), new, old)
+
+    def step(carry, it):
+        p, s, best = carry
+        (loss, out), grads = jax.value_and_grad(objective, has_aux=True)(p)
+        best = keep_better(candidate(p, out, it), best)
+        updates, s = tx.update(grads, s, p)
+        return (optax.apply_updates(p, updates), s, best), loss
+
+    iters = cfg.optimiser.iters
+    shapes = jax.eval_shape(functools.partial(rollout, cfg=cfg), params, shifted)
+    worst = dict(
+        params=params,
+        positions=jnp.zeros(shapes.positions.shape),
+        attention=jnp.zeros(shapes.attention.shape),
+        loss=jnp.float32(jnp.inf),
+        feasible=jnp.bool_(False),
+        it=jnp.int32(-1),
+    )
+    (p, s, best), history = jax.lax.scan(
+        step, (params, opt_state, worst), jnp.arange(iters, dtype=jnp.int32)
+    )
+    best = keep_better(candidate(p, rollout(p, shifted, cfg), jnp.int32(iters)), best)
+    positions = best["positions"].at[:, 0].add(s0)
+    vel, acc, jerk = metrics.kinematics(positions, scenario, cfg.dt)
+    return Plan(
+        positions=positions,
+        velocities=vel,
+        accelerations=acc,
+        jerk=jerk,
+        attention=best["attention"],
+        loss=best["loss"],
+        loss_history=history,
+        feasible=best["feasible"],
+        best_iter=best["it"],
+        params=best["params"],
+        opt_state=s,
+    )
+
+
+def _plan_one(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> Plan:
+    params, opt_state = _init(scenario, cfg, key)
+    return _optimise(params, opt_state, scenario, cfg)
+
+
+_plan_jit = jax.jit(_plan_one, static_argnames="cfg")
+_optimise_jit = jax.jit(_optimise, static_argnames="cfg")
+_init_jit = jax.jit(_init, static_argnames="cfg")
+
+
+def _default_key(key: jax.Array | None) -> jax.Array:
+    return jax.random.key(0) if key is None else key
+
+
+def init(
+    scenario: Scenario, cfg: PlannerConfig | None = None, key: jax.Array | None = None
+) -> tuple[Any, Any]:
+    """Initial network weights and optimiser state for ``scenario``'s padding."""
+    cfg = PlannerConfig() if cfg is None else cfg
+    _check_config(cfg)
+    _check_scenario(scenario, cfg, batched=False)
+    return _init_jit(scenario.replace(meta=()), cfg, _default_key(key))
+
+
+def plan(
+    scenario: Scenario, cfg: PlannerConfig | None = None, key: jax.Array | None = None
+) -> Plan:
+    """Plans one scenario: init from ``key``, K optimiser steps, best feasible iterate.
+
+    Jit-compiled once per (config, padding); a second scenario with the same
+    padding reuses the compiled function. Callable inside the user's own jit.
+
+    Args:
+      scenario: one ``Scenario`` (no leading axis).
+      cfg: the frozen ``PlannerConfig`` (default ``PlannerConfig()``).
+      key: PRNG key of the weight initialisation (default ``key(0)``).
+
+    Returns:
+      ``Plan`` with positions (N+1, 2), velocities, attention (N, A), loss,
+      loss_history (K,), feasible, and the weights for warm starts.
+    """
+    cfg = PlannerConfig() if cfg is None else cfg
+    _check_config(cfg)
+    _check_scenario(scenario, cfg, batched=False)
+    return _plan_jit(scenario.replace(meta=()), cfg, _default_key(key))
+
+
+def replan(scenario: Scenario, cfg: PlannerConfig, params: Any, opt_state: Any) -> Plan:
+    """Warm-started plan: continues from previous weights and optimiser state.
+
+    For receding-horizon replanning; use a config with few optimiser steps
+    (``cfg.replace(iters=5)``) for an online budget.
+    """
+    _check_config(cfg)
+    _check_scenario(scenario, cfg, batched=False)
+    return _optimise_jit(params, opt_state, scenario.replace(meta=()), cfg)
+
+
+@functools.lru_cache(maxsize=32)
+def _batched(cfg: PlannerConfig, devices: tuple, mode: str):
+    def per_shard(batch, key):
+        if mode == "vmap":
+            return jax.vmap(_plan_one, in_axes=(0, None, None))(batch, cfg, key)
+        return jax.lax.map(lambda sc: _plan_one(sc, cfg, key), batch)
+
+    if len(devices) == 1:
+        return jax.jit(per_shard)
+    mesh = Mesh(np.asarray(devices), ("batch",))
+    spec = PartitionSpec("batch")
+    return jax.jit(
+        jax.shard_map(
+            per_shard,
+            mesh=mesh,
+            in_specs=(spec, PartitionSpec()),
+            out_specs=spec,
+            check_vma=False,
+        )
+    )
+
+
+def plan_batch(
+    scenarios: Scenario,
+    cfg: PlannerConfig | None = None,
+    key: jax.Array | None = None,
+    *,
+    devices: int | None = None,
+    mode: str = "map",
+) -> Plan:
+    """Plans a batch of scenarios (leading axis n) in one jit-compiled call.
+
+    Every scenario starts from the same initial weights (``key``), so the
+    result equals a loop of ``plan(scenarios[i], cfg, key)``. The batch is
+    split over ``devices`` local devices (default: all) with ``shard_map``;
+    each device runs its share with ``lax.map`` (``mode="map"``, fastest on
+    CPU) or ``jax.vmap`` (``mode="vmap"``, better on accelerators).
+
+    Returns:
+      ``Plan`` with a leading axis n on every leaf.
+    """
+    cfg = PlannerConfig() if cfg is None else cfg
+    _check_config(cfg)
+    if mode not in ("map", "vmap"):
+        raise ValueError(f"mode={mode!r}: use 'map' or 'vmap'")
+    _check_scenario(scenarios, cfg, batched=True)
+    n = scenarios.ego.shape[0]
+    local = jax.local_devices()
+    n_dev = len(local) if devices is None else devices
+    if not 1 <= n_dev <= len(local):
+        raise ValueError(f"devices={devices}: this host has {len(local)} local devices")
+    n_dev = min(n_dev, n)
+    batch = scenarios.replace(meta=())
+    pad = (-n) % n_dev
+    if pad:
+        batch = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), batch)
+    out = _batched(cfg, tuple(local[:n_dev]), mode)(batch, _default_key(key))
+    return jax.tree.map(lambda x: x[:n], out) if pad else out

@@ -1,0 +1,40 @@
+"""Shared scenario builders and a small planner config (one compile per session)."""
+
+import numpy as np
+import pytest
+
+import stgjax
+
+N = 50
+DT = 0.1
+T = np.arange(N + 1) * DT
+
+# Small but complete: every test that plans shares this config, so it compiles once.
+SMALL = stgjax.PlannerConfig(
+    model=stgjax.ModelConfig(n_virtual=5, width=16, heads=2, mlp_hidden=32),
+    optimiser=stgjax.OptimiserConfig(iters=15, learning_rate=3e-2),
+)
+
+
+def constant_speed_actors(s0, d, v):
+    """(N+1, n, 2) centres and (N+1, n) speeds of actors driving at constant speed."""
+    s0, d, v = (np.atleast_1d(np.asarray(x, float)) for x in (s0, d, v))
+    s = s0[None] + v[None] * T[:, None]
+    return np.stack([s, np.broadcast_to(d, s.shape)], -1), np.broadcast_to(v, s.shape).copy()
+
+
+def traffic_scenario(seed, n_actors=None, **kw):
+    """A random straight 3-lane scenario with constant-speed actors off the ego."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 20)) if n_actors is None else n_actors
+    lane = rng.choice([-3.2, 0.0, 3.2], n)
+    s0 = rng.uniform(-80, 120, n)
+    s0 = np.where(np.abs(s0) < 15, s0 + 30 * np.sign(s0 + 1e-3), s0)
+    v = rng.uniform(14, 22, n)
+    actors, speed = constant_speed_actors(s0, lane, v)
+    return stgjax.make_scenario([0.0, 0.0, rng.uniform(15, 22), 0.0], actors, speed, **kw)
+
+
+@pytest.fixture
+def small_cfg():
+    return SMALL

@@ -1,0 +1,69 @@
+"""Metrics against analytic trajectories (paper §IV-C)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from conftest import T, constant_speed_actors
+
+import stgjax
+from stgjax import metrics
+
+CFG = stgjax.PlannerConfig()
+evaluate = jax.jit(stgjax.evaluate, static_argnums=2)
+
+
+def test_constant_velocity_has_zero_jerk_and_known_distance():
+    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0])
+    positions = jnp.asarray(np.stack([20 * T, 0 * T], 1), jnp.float32)
+    m = evaluate(positions, sc, CFG)
+    np.testing.assert_allclose(m.discomfort, 0.0, atol=1e-3)
+    np.testing.assert_allclose(m.distance, 100.0, rtol=1e-6)
+    assert bool(m.feasible) and not bool(m.collision)
+    np.testing.assert_allclose(m.risk, 0.0, atol=1e-12)
+    assert np.isinf(float(m.ttc_min))
+
+
+def test_quintic_gives_the_analytic_mean_jerk():
+    # s = 15 t + c t^5: jerk = 60 c t^2, (1/T) * integral_0^T |J| dt = 20 c T^2 = 0.5
+    c = 1e-3
+    sc = stgjax.make_scenario([0.0, 0.0, 15.0, 0.0])
+    positions = jnp.asarray(np.stack([15 * T + c * T**5, 0 * T], 1), jnp.float32)
+    m = evaluate(positions, sc, CFG)
+    # backward differences evaluate J at t - 1.5 dt: (1/50) sum 60 c (t_k - 0.15)^2
+    discrete = np.mean(60 * c * (T[1:] - 0.15) ** 2)
+    np.testing.assert_allclose(discrete, 0.5, rtol=0.07)
+    np.testing.assert_allclose(m.discomfort, discrete, rtol=0.02)
+
+
+def test_lateral_jerk_counts_in_the_norm():
+    # d = c t^3 -> lateral jerk 6c everywhere after the start
+    c = 0.01
+    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0])
+    positions = jnp.asarray(np.stack([20 * T, c * T**3], 1), jnp.float32)
+    _, _, jerk = metrics.kinematics(positions, sc, 0.1)
+    np.testing.assert_allclose(jerk[3:, 1], 6 * c, rtol=1e-2)
+
+
+def test_head_on_overlap_is_a_collision():
+    actors, speed = constant_speed_actors([80.0], [0.0], [-20.0])
+    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], actors, speed)
+    positions = jnp.asarray(np.stack([20 * T, 0 * T], 1), jnp.float32)
+    m = evaluate(positions, sc, CFG)
+    assert bool(m.collision) and not bool(m.feasible)
+    # they meet at t = 2 s; the gap at t = 0 is 80 - 4.5 at a closing speed of 40
+    np.testing.assert_allclose(m.ttc_min, 0.0, atol=1e-6)
+
+
+def test_side_by_side_in_the_next_lane_is_no_collision():
+    actors, speed = constant_speed_actors([0.0], [3.2], [20.0])
+    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], actors, speed)
+    positions = jnp.asarray(np.stack([20 * T, 0 * T], 1), jnp.float32)
+    assert not bool(evaluate(positions, sc, CFG).collision)
+
+
+def test_speed_above_the_window_is_a_kinematic_violation():
+    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0])  # v_max = 22.2, a_max_long = 3
+    jump = np.stack([25 * T, 0 * T], 1)  # 20 -> 25 m/s in one step
+    m = evaluate(jnp.asarray(jump, jnp.float32), sc, CFG)
+    assert not bool(m.kinematic_ok) and not bool(m.feasible)
+    np.testing.assert_allclose(m.max_accel_long, 50.0, rtol=1e-3)

@@ -1,0 +1,127 @@
+"""The jitted planner: transformations agree, padding is invisible, plans are feasible
+and drive sensibly."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import SMALL, constant_speed_actors, traffic_scenario
+
+import stgjax
+from stgjax import planner
+
+
+def assert_plans_close(a, b, atol=1e-4):
+    np.testing.assert_allclose(a.positions, b.positions, rtol=1e-4, atol=atol)
+    np.testing.assert_allclose(a.loss_history, b.loss_history, rtol=1e-4)
+
+
+def test_rollout_jit_equals_eager():
+    sc = traffic_scenario(1)
+    params, _ = stgjax.init(sc, SMALL, jax.random.key(0))
+    with jax.disable_jit():
+        eager = planner.rollout(params, sc, SMALL)
+    jitted = jax.jit(planner.rollout, static_argnums=2)(params, sc, SMALL)
+    # float32 reassociation under jit: positions agree to 1e-4 relative
+    np.testing.assert_allclose(eager.positions, jitted.positions, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(eager.loss, jitted.loss, rtol=1e-4)
+
+
+def test_second_scenario_does_not_recompile():
+    a, b = traffic_scenario(2), traffic_scenario(3)
+    stgjax.plan(a, SMALL)
+    before = planner._plan_jit._cache_size()
+    stgjax.plan(b, SMALL)
+    stgjax.plan(b.replace(meta=(("density", "high"),)), SMALL)  # host metadata is stripped
+    assert planner._plan_jit._cache_size() == before
+
+
+def test_plan_batch_equals_a_loop_of_plan():
+    scenarios = [traffic_scenario(s) for s in (4, 5, 6)]
+    batch = stgjax.stack(scenarios)
+    key = jax.random.key(7)
+    batched = stgjax.plan_batch(batch, SMALL, key)
+    vmapped = stgjax.plan_batch(batch, SMALL, key, mode="vmap")
+    for i, sc in enumerate(scenarios):
+        one = stgjax.plan(sc, SMALL, key)
+        assert_plans_close(jax.tree.map(lambda x, i=i: x[i], batched), one)
+        assert_plans_close(jax.tree.map(lambda x, i=i: x[i], vmapped), one)
+
+
+def test_empty_slots_and_slot_order_leave_the_plan_unchanged():
+    sc = traffic_scenario(8, n_actors=6)
+    base = stgjax.plan(sc, SMALL)
+    rng = np.random.default_rng(0)
+    perm = rng.permutation(sc.max_actors)
+    permuted = sc.replace(
+        actors=sc.actors[:, perm],
+        actor_speed=sc.actor_speed[:, perm],
+        actor_valid=sc.actor_valid[:, perm],
+        actor_size=sc.actor_size[perm],
+    )
+    assert_plans_close(stgjax.plan(permuted, SMALL), base)
+    # garbage in the empty slots changes nothing
+    junk = ~sc.actor_valid
+    noisy = sc.replace(
+        actors=jnp.where(
+            junk[..., None], 1e3 * jax.random.normal(jax.random.key(1), sc.actors.shape), sc.actors
+        ),
+        actor_speed=jnp.where(junk, 55.0, sc.actor_speed),
+    )
+    assert_plans_close(stgjax.plan(noisy, SMALL), base)
+    attention = np.asarray(base.attention)
+    assert np.all(attention[:, ~np.asarray(sc.actor_valid[1])] == 0)
+
+
+def test_empty_road_keeps_speed_up_to_v_max():
+    sc = stgjax.make_scenario([0.0, 0.0, 15.0, 0.0])
+    p = stgjax.plan(sc, SMALL)
+    v_max = float(sc.limits.v_max)
+    assert bool(p.feasible)
+    assert float(p.velocities[-1, 0]) > 0.97 * v_max
+    assert np.all(np.asarray(p.velocities[:, 0]) <= v_max + 1e-2)
+    # and it stays within the road
+    assert np.all(np.abs(np.asarray(p.positions[:, 1])) <= float(sc.d_upper) + 1e-3)
+
+
+def test_fsps_follows_the_recommended_speed():
+    limits = stgjax.Limits.create(v_rec=15.0)
+    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], limits=limits, task="FSPS")
+    p = stgjax.plan(sc, SMALL)
+    assert bool(p.feasible)
+    np.testing.assert_allclose(p.velocities[-1, 0], 15.0, atol=0.3)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_slow_lead_is_followed_or_passed_without_collision(seed):
+    # a lead 25 m ahead at 12 m/s; ego at 20 m/s; the next lanes are free
+    actors, speed = constant_speed_actors([25.0], [0.0], [12.0])
+    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], actors, speed)
+    p = stgjax.plan(sc, SMALL, jax.random.key(seed))
+    m = stgjax.evaluate(p.positions, sc, SMALL)
+    assert bool(p.feasible) and bool(m.feasible) and not bool(m.collision)
+    lead_end = np.asarray(sc.actors[-1, 0])
+    ego_end = np.asarray(p.positions[-1])
+    changed_lane = abs(ego_end[1]) > 1.6
+    assert changed_lane or ego_end[0] < lead_end[0] - 4.5
+
+
+def test_returned_plans_are_feasible_per_evaluate():
+    batch = stgjax.stack([traffic_scenario(s) for s in range(10, 16)])
+    plans = stgjax.plan_batch(batch, SMALL)
+    m = jax.vmap(stgjax.evaluate, in_axes=(0, 0, None))(
+        plans.positions, batch.replace(meta=()), SMALL
+    )
+    np.testing.assert_array_equal(m.feasible, plans.feasible)
+    assert np.all(np.asarray(plans.feasible))
+    np.testing.assert_allclose(plans.positions[:, 0], batch.ego[:, :2], atol=1e-5)
+
+
+def test_warm_replan_continues_from_the_weights():
+    sc = traffic_scenario(20)
+    first = stgjax.plan(sc, SMALL)
+    few = SMALL.replace(iters=3)
+    again = stgjax.replan(sc, few, first.params, first.opt_state)
+    assert again.loss_history.shape == (3,)
+    # starting from the best weights, the warm plan is at least as good
+    assert float(again.loss) <= float(first.loss) + 1e-3
