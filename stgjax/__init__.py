@@ -8,7 +8,7 @@ Public API (re-exports only)::
     m = stgjax.evaluate(plan.positions, scenario, cfg)
 """
 
-from stgjax import baselines, frenet, scenarios
+from stgjax import baselines, frenet, potentials, scenarios
 from stgjax.metrics import evaluate
 from stgjax.planner import init, plan, plan_batch, replan, rollout
 from stgjax.types import (
@@ -48,6 +48,7 @@ __all__ = [
     "make_scenario",
     "plan",
     "plan_batch",
+    "potentials",
     "replan",
     "rollout",
     "scenarios",

@@ -274,6 +274,7 @@ def traffic(
         version=CACHE_VERSION, density=density, seed=seed, net=_file_digest(net), route=route,
         flow=flow, lo=lo, hi=hi, chunk=CHUNK, max_actors=max_actors, around=simulate.AROUND,
         sumo=networks.sumo_version(), per_window=simulate.PER_WINDOW,
+        vtypes=hashlib.sha256(simulate.VTYPES.encode()).hexdigest()[:12],
     )  # fmt: skip
     folder = root / "traffic"
 

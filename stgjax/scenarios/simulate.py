@@ -28,12 +28,12 @@ WARMUP = 40.0  # s before the first scenario (the road starts filled, see _route
 PER_WINDOW = 4  # scenarios cut from one 5 s window, egos >= 2 AROUND apart
 
 VTYPES = """
-  <vType id="car" length="4.5" width="1.8" accel="2.6" decel="3.0" sigma="0.5"
+  <vType id="car" length="4.5" width="1.8" accel="2.6" decel="3.0" sigma="0.2"
          speedFactor="normc(0.9,0.08,0.65,1.0)" laneChangeModel="SL2015" maxSpeedLat="1.0"/>
-  <vType id="van" length="5.5" width="2.0" accel="2.0" decel="3.0" sigma="0.5"
+  <vType id="van" length="5.5" width="2.0" accel="2.0" decel="3.0" sigma="0.2"
          speedFactor="normc(0.85,0.08,0.6,1.0)" laneChangeModel="SL2015" maxSpeedLat="0.8"/>
   <vType id="truck" vClass="truck" length="10.0" width="2.5" accel="1.2" decel="3.0"
-         sigma="0.4" speedFactor="normc(0.75,0.05,0.6,0.9)" laneChangeModel="SL2015"
+         sigma="0.2" speedFactor="normc(0.75,0.05,0.6,0.9)" laneChangeModel="SL2015"
          maxSpeedLat="0.6"/>
   <vTypeDistribution id="mix" vTypes="car van truck" probabilities="0.75 0.15 0.10"/>
 """
