@@ -93,7 +93,10 @@ def np_sample(c, t_end, t, hold_velocity):
     return inside
 
 
-def np_cost(pos, sc, p=stgjax.PotentialConfig()):
+PC = stgjax.PotentialConfig()
+
+
+def np_cost(pos, sc, p=PC):
     actors, valid = np.asarray(sc.actors, float), np.asarray(sc.actor_valid)
     speed_a, size = np.asarray(sc.actor_speed, float), np.asarray(sc.actor_size, float)
     lim = sc.limits
