@@ -22,7 +22,7 @@ import jraph
 import numpy as np
 
 from stgjax.behavior import Constraints, speed_window
-from stgjax.types import PlannerConfig, Scenario
+from stgjax.types import FSPS, PlannerConfig, Scenario
 
 REL_ACTOR_EGO, REL_EGO_ACTOR, REL_EGO_VS, REL_EGO_VD, REL_VS_VS, REL_VD_VD = range(6)
 N_RELATIONS = 6
@@ -97,6 +97,17 @@ def lateral_window(
     return jnp.where(empty, toward, lo), jnp.where(empty, toward, hi)
 
 
+def jerk_limited(
+    lo: jax.Array, hi: jax.Array, v: jax.Array, a: jax.Array, jerk_max: jax.Array, dt: float
+) -> tuple[jax.Array, jax.Array]:
+    """Narrows a speed window [lo, hi] to the speeds reachable with |jerk| <=
+    ``jerk_max`` from acceleration ``a``: [v + (a - j dt) dt, v + (a + j dt) dt],
+    clipped into [lo, hi] (so when they miss, the nearest end of [lo, hi])."""
+    j_lo = v + (a - jerk_max * dt) * dt
+    j_hi = v + (a + jerk_max * dt) * dt
+    return jnp.clip(j_lo, lo, hi), jnp.clip(j_hi, lo, hi)
+
+
 def virtual_nodes(
     state: jax.Array, c: Constraints, scenario: Scenario, cfg: PlannerConfig
 ) -> tuple[jax.Array, jax.Array]:
@@ -106,16 +117,21 @@ def virtual_nodes(
     d in [max(d_lower, d - d_ddot_max t_s^2), min(d_upper, d + d_ddot_max t_s^2)],
     s in [s + s_dot_min t_s, s + s_dot_max t_s].
     ``"kinematic"``: s + t_s [lo, hi] of ``longitudinal_window`` and
-    d + t_s [lo, hi] of ``lateral_window``.
+    d + t_s [lo, hi] of ``lateral_window``, narrowed by ``jerk_limited`` to
+    ``cfg.jerk_max`` in DTT (doubled while Routine 1 has doubled a limit, an
+    actor being inside the safety gap); the jerk bound is a comfort preference,
+    never allowed to break a speed, acceleration or road limit.
 
     Args:
-      state: (4,) (s, d, s_dot, d_dot) at step k [m, m, m/s, m/s].
+      state: (6,) (s, d, s_dot, d_dot, s_ddot, d_ddot) at step k [m, m/s, m/s^2];
+        a (4,) state means zero acceleration.
       c: Routine 1 at step k.
 
     Returns:
       (V_s, V_d), equally spaced from the minimum to the maximum [m].
     """
-    s, d, s_dot, d_dot = state
+    s, d, s_dot, d_dot = state[:4]
+    s_ddot, d_ddot = (state[4], state[5]) if state.shape[0] > 4 else (0.0 * s, 0.0 * s)
     dt = cfg.dt
     n_v = cfg.model.n_virtual
     if cfg.virtual_nodes == "paper":
@@ -127,6 +143,16 @@ def virtual_nodes(
     else:
         v_lo, v_hi = longitudinal_window(s_dot, c, scenario.task, dt)
         vd_lo, vd_hi = lateral_window(d, d_dot, c, scenario, dt)
+        if cfg.jerk_max is not None:
+            lim = scenario.limits
+            danger = (c.s_ddot_dec_max > lim.a_max_long) | (c.s_ddot_acc_max > lim.a_max_long)
+            jerk = jnp.where(danger, 2.0 * cfg.jerk_max, cfg.jerk_max)  # doubled as in Routine 1
+            # FSPS caps the speed at v_rec, a window the ego often starts outside;
+            # reaching it at full rate and then easing off at a bounded jerk would
+            # overshoot, so FSPS plans have no jerk bound.
+            jerk = jnp.where(scenario.task == FSPS, jnp.inf, jerk)
+            v_lo, v_hi = jerk_limited(v_lo, v_hi, s_dot, s_ddot, jerk, dt)
+            vd_lo, vd_hi = jerk_limited(vd_lo, vd_hi, d_dot, d_ddot, jerk, dt)
         s_min, s_max = s + v_lo * dt, s + v_hi * dt
         d_min, d_max = d + vd_lo * dt, d + vd_hi * dt
     frac = jnp.linspace(0.0, 1.0, n_v)  # eqs. (7), (9), (10): equal spacing

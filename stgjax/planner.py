@@ -89,19 +89,21 @@ def rollout(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Rollout:
       and loss = sum(U_o + U_v) (eq. 21).
     """
     net = STGNet(cfg.model)
+    reach_s = potentials.reach(scenario)
 
     def step(state, xs):
         act, spd, val, act_next, val_next = xs
         c = behavior.constraints_at(state[:2], act, spd, val, scenario)
         v_s, v_d = graph.virtual_nodes(state, c, scenario, cfg)
-        g = graph.build_graph(state, act_next, val_next, v_s, v_d, cfg.dt)
+        g = graph.build_graph(state[:4], act_next, val_next, v_s, v_d, cfg.dt)
         y, attention = net.apply(params, g, v_s, v_d)
         vel = (y - state[:2]) / cfg.dt
+        acc = (vel - state[2:4]) / cfg.dt
         _, s_dot_max = behavior.speed_window(c, scenario.task)
         u_o, u_v = potentials.step_potentials(
-            y, vel[0], s_dot_max, act_next, val_next, cfg.potential
+            y, vel[0], s_dot_max, act_next, val_next, reach_s, cfg.potential
         )
-        return jnp.concatenate([y, vel]), (y, u_o, u_v, attention)
+        return jnp.concatenate([y, vel, acc]), (y, u_o, u_v, attention)
 
     xs = (
         scenario.actors[:-1],
@@ -110,7 +112,8 @@ def rollout(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Rollout:
         scenario.actors[1:],
         scenario.actor_valid[1:],
     )
-    _, (ys, u_o, u_v, attention) = jax.lax.scan(step, scenario.ego, xs)
+    state0 = jnp.concatenate([scenario.ego, scenario.ego_accel])
+    _, (ys, u_o, u_v, attention) = jax.lax.scan(step, state0, xs)
     positions = jnp.concatenate([scenario.ego[None, :2], ys])
     return Rollout(positions, u_o, u_v, attention, jnp.sum(u_o + u_v))
 

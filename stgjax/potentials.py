@@ -1,8 +1,10 @@
 """Potential functions of the paper, eqs. (17)-(21): the planner's loss and MFP's cost.
 
-Distances are between vehicle centres in the Frenet frame. Empty actor slots
-are replaced by a far sentinel before any division ("double where"), so values
-and gradients stay finite.
+Our reading of "distanced by ds and dd" (eqs. 17-18): ds is the bumper-to-bumper
+gap (|s_i - s| minus half of both lengths, smoothly floored at 0, so an actor
+alongside has ds ~ 0 and a truck counts by its length), dd the lateral offset
+of the centres. Empty actor slots are replaced by a far sentinel before any
+division ("double where"), so values and gradients stay finite.
 """
 
 from __future__ import annotations
@@ -14,6 +16,14 @@ from stgjax import behavior
 from stgjax.types import PlannerConfig, PotentialConfig, Scenario
 
 FAR = 1e3  # m, sentinel distance of an empty slot
+GAP_SOFTNESS = 0.5  # m, width of the smooth floor of the longitudinal gap
+
+
+def longitudinal_gap(ds: jax.Array, reach: jax.Array) -> jax.Array:
+    """Bumper-to-bumper gap |ds| - reach, floored smoothly at 0 [m]:
+    0.5 (x + sqrt(x^2 + GAP_SOFTNESS^2)); keeps a gradient inside an overlap."""
+    x = jnp.abs(ds) - reach
+    return 0.5 * (x + jnp.sqrt(x**2 + GAP_SOFTNESS**2))
 
 
 def u_long(ds: jax.Array, p: PotentialConfig) -> jax.Array:
@@ -27,15 +37,26 @@ def u_lat(ds: jax.Array, dd: jax.Array, p: PotentialConfig) -> jax.Array:
 
 
 def u_obstacle(
-    ego_sd: jax.Array, actors_sd: jax.Array, valid: jax.Array, p: PotentialConfig
+    ego_sd: jax.Array,
+    actors_sd: jax.Array,
+    valid: jax.Array,
+    reach: jax.Array,
+    p: PotentialConfig,
 ) -> jax.Array:
     """Eq. (19): U_o = sum of U_lat over the valid actors.
 
     Args:
-      ego_sd: (2,) [m]; actors_sd: (A, 2) [m]; valid: (A,) bool.
+      ego_sd: (2,) [m]; actors_sd: (A, 2) [m]; valid: (A,) bool;
+      reach: (A,) half the ego's plus half each actor's length [m].
     """
     delta = jnp.where(valid[:, None], actors_sd - ego_sd, FAR)
-    return jnp.sum(jnp.where(valid, u_lat(delta[:, 0], delta[:, 1], p), 0.0))
+    gap = longitudinal_gap(delta[:, 0], reach)
+    return jnp.sum(jnp.where(valid, u_lat(gap, delta[:, 1], p), 0.0))
+
+
+def reach(scenario: Scenario) -> jax.Array:
+    """(A,) half the ego's plus half each actor's length [m]."""
+    return (scenario.ego_size[0] + scenario.actor_size[:, 0]) / 2
 
 
 def u_velocity(
@@ -55,10 +76,11 @@ def step_potentials(
     s_dot_max: jax.Array,
     actors_next: jax.Array,
     valid_next: jax.Array,
+    reach_s: jax.Array,
     p: PotentialConfig,
 ) -> tuple[jax.Array, jax.Array]:
     """(U_o^{k+1}, U_v^{k+1}) of one step; ``s_dot_max`` from Routine 1 at step k."""
-    u_o = u_obstacle(y_next, actors_next, valid_next, p)
+    u_o = u_obstacle(y_next, actors_next, valid_next, reach_s, p)
     return u_o, u_velocity(s_dot_next, u_o, s_dot_max, p)
 
 
@@ -81,7 +103,9 @@ def trajectory_potentials(
     def one(k_pos, k_act, k_spd, k_val, next_act, next_val, next_pos, next_speed):
         c = behavior.constraints_at(k_pos, k_act, k_spd, k_val, scenario)
         _, hi = behavior.speed_window(c, scenario.task)
-        return step_potentials(next_pos, next_speed, hi, next_act, next_val, cfg.potential)
+        return step_potentials(
+            next_pos, next_speed, hi, next_act, next_val, reach(scenario), cfg.potential
+        )
 
     return jax.vmap(one)(
         positions[:-1],

@@ -123,7 +123,7 @@ class OptimiserConfig:
       clip_norm: global gradient-norm clip applied before Adam.
     """
 
-    iters: int = 100
+    iters: int = 30
     learning_rate: float = 1e-2
     clip_norm: float = 10.0
 
@@ -158,12 +158,15 @@ class PlannerConfig:
       virtual_nodes: ``"kinematic"`` (default: windows that respect the speed,
         acceleration and road limits by construction) or ``"paper"`` (eqs.
         (5)-(10) read literally).
+      jerk_max: comfort jerk bound of the kinematic windows [m/s^3], doubled
+        while an actor is inside the safety gap; None for no bound.
       model, potential, optimiser, tolerance: nested settings.
     """
 
     horizon: int = 50
     dt: float = 0.1
     virtual_nodes: str = "kinematic"
+    jerk_max: float | None = 1.0
     model: ModelConfig = ModelConfig()
     potential: PotentialConfig = PotentialConfig()
     optimiser: OptimiserConfig = OptimiserConfig()
@@ -173,6 +176,8 @@ class PlannerConfig:
         _positive(self, "horizon")
         if not (np.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"PlannerConfig.dt={self.dt} must be a positive time step in s")
+        if self.jerk_max is not None and not (np.isfinite(self.jerk_max) and self.jerk_max > 0):
+            raise ValueError(f"PlannerConfig.jerk_max={self.jerk_max} must be > 0 m/s^3 or None")
         if self.virtual_nodes not in ("kinematic", "paper"):
             raise ValueError(
                 f"PlannerConfig.virtual_nodes={self.virtual_nodes!r}: use 'kinematic' or 'paper'"

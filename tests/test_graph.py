@@ -26,8 +26,8 @@ def free_constraints(sc):
     return behavior.routine1(1e6, 1e6, 0.0, 0.0, sc.limits, sc.task)
 
 
-def nodes(state, sc, mode):
-    cfg = dataclasses.replace(SMALL, virtual_nodes=mode)  # N_V = 5, dt = 0.1
+def nodes(state, sc, mode, jerk_max=None):
+    cfg = dataclasses.replace(SMALL, virtual_nodes=mode, jerk_max=jerk_max)  # N_V = 5, dt = 0.1
     c = free_constraints(sc)
     return jax.jit(graph.virtual_nodes, static_argnums=3)(jnp.asarray(state), c, sc, cfg)
 
@@ -54,6 +54,17 @@ def test_kinematic_virtual_nodes_by_hand():
     np.testing.assert_allclose(v_s, [11.97, 11.985, 12.0, 12.015, 12.03], rtol=1e-6)
     # lateral speed in [0.1 - 0.15, 0.1 + 0.15]; d = 0.5 + 0.1 d_dot
     np.testing.assert_allclose(v_d, [0.495, 0.5025, 0.51, 0.5175, 0.525], rtol=1e-6)
+
+
+def test_jerk_bound_narrows_the_kinematic_windows():
+    sc = scenario_with_road(-4.0, 4.0)
+    # accelerating at 1 m/s^2 with |jerk| <= 2: next acceleration in [0.8, 1.2]
+    v_s, v_d = nodes([10.0, 0.5, 20.0, 0.1, 1.0, 0.0], sc, "kinematic", jerk_max=2.0)
+    np.testing.assert_allclose([v_s[0], v_s[-1]], [10 + 0.1 * 20.08, 10 + 0.1 * 20.12], rtol=1e-6)
+    np.testing.assert_allclose([v_d[0], v_d[-1]], [0.5 + 0.1 * 0.08, 0.5 + 0.1 * 0.12], rtol=1e-5)
+    # a jerk window outside the speed window collapses onto its nearest end
+    v_s, _ = nodes([10.0, 0.5, 21.95, 0.0, 3.0, 0.0], sc, "kinematic", jerk_max=2.0)
+    np.testing.assert_allclose(v_s, np.full(5, 10 + 0.1 * 22.0), rtol=1e-6)
 
 
 def test_kinematic_speed_window_capped_by_routine():

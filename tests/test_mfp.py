@@ -111,7 +111,9 @@ def np_cost(pos, sc, p=PC):
         j = np.argmin(gaps)
         v_cap = speed_a[k, j] if gaps[j] < float(lim.s_safe) else float(lim.v_max)
         delta = actors[k + 1] - pos[k + 1]
-        u_long = p.b1 / (p.b2 * np.abs(delta[:, 0]) + p.eps1) ** 2
+        x = np.abs(delta[:, 0]) - (float(sc.ego_size[0]) + size[:, 0]) / 2
+        gap = 0.5 * (x + np.sqrt(x**2 + 0.25))
+        u_long = p.b1 / (p.b2 * gap + p.eps1) ** 2
         u_o = np.sum(
             np.where(valid[k + 1], p.b3 * u_long / (p.b4 * np.abs(delta[:, 1]) + p.eps1) ** 2, 0)
         )
