@@ -1,0 +1,371 @@
+"""``python -m stgjax.bench``: the paper's Table II on real SUMO scenarios, with timings.
+
+STG plans the whole batch in one jit-compiled call (sharded over the local
+devices; on a CPU the bench asks for two host devices unless the user chose),
+MFP in one vmapped call, and the ego's recorded SL2015 trajectory is scored
+with the same metrics. Success = a feasible plan (``metrics.evaluate``); the
+medians, means and interquartile ranges are over each planner's successful
+plans, as in the paper.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+PAPER = {  # Table II: median discomfort [m/s^3], risk, distance [m]; success rate
+    "low": {
+        "STG": (0.52, 5.76, 108.24, 1.00),
+        "MFP": (0.20, 5.19, 104.22, 0.73),
+        "SL2015": (2.41, 5.81, 109.58, 1.00),
+    },
+    "medium": {
+        "STG": (1.04, 6.30, 108.55, 1.00),
+        "MFP": (0.22, 7.12, 96.85, 0.71),
+        "SL2015": (2.26, 10.24, 96.98, 1.00),
+    },
+    "high": {
+        "STG": (1.12, 7.08, 109.39, 1.00),
+        "MFP": (0.26, 7.42, 97.92, 0.67),
+        "SL2015": (2.88, 10.84, 98.26, 1.00),
+    },
+}
+PLANNERS = ("STG", "MFP", "SL2015")
+METRICS = ("discomfort", "risk", "distance")
+
+
+def _set_devices(n: int | None) -> None:
+    """Asks for ``n`` CPU devices (default 2) before the backend starts."""
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return
+    try:
+        jax.config.update("jax_num_cpu_devices", n or 2)
+    except (AttributeError, RuntimeError):  # older jax or backend already up
+        pass
+
+
+def summarize(per: dict[str, np.ndarray]) -> dict[str, float]:
+    """Success rate and median / mean / IQR of each metric over the successes."""
+    ok = np.asarray(per["feasible"], bool)
+    out: dict[str, float] = dict(n=int(ok.size), n_success=int(ok.sum()))
+    out["success_rate"] = float(ok.mean()) if ok.size else float("nan")
+    for name in METRICS:
+        x = np.asarray(per[name], float)[ok]
+        if x.size:
+            q1, q3 = np.percentile(x, [25, 75])
+            out.update(
+                {f"{name}_median": float(np.median(x)), f"{name}_mean": float(x.mean()),
+                 f"{name}_iqr": float(q3 - q1)}
+            )  # fmt: skip
+        else:
+            out.update({f"{name}_median": None, f"{name}_mean": None, f"{name}_iqr": None})
+    return out
+
+
+def _metrics_table(positions, batch, cfg) -> dict[str, np.ndarray]:
+    import stgjax
+
+    m = jax.jit(jax.vmap(stgjax.evaluate, in_axes=(0, 0, None)), static_argnums=2)(
+        positions, batch, cfg
+    )
+    return {k: np.array(v) for k, v in vars(m).items()}
+
+
+def _timeit(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".part")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def _fmt(x: Any, digits: int = 2) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def table(results: dict) -> str:
+    """Table II as Markdown, ours beside the paper's."""
+    lines = [
+        "| density | planner | success | discomfort [m/s³] | risk | distance [m] "
+        "| paper success | paper discomfort | paper risk | paper distance |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for density, per in results.items():
+        for planner, r in per.items():
+            p = PAPER.get(density, {}).get(planner)
+            paper = [f"{p[3]:.0%}", f"{p[0]:.2f}", f"{p[1]:.2f}", f"{p[2]:.2f}"] if p else ["-"] * 4
+            lines.append(
+                f"| {density} | {planner} | {r['success_rate']:.0%} ({r['n_success']}/{r['n']}) "
+                f"| {_fmt(r['discomfort_median'])} | {_fmt(r['risk_median'])} "
+                f"| {_fmt(r['distance_median'])} | " + " | ".join(paper) + " |"
+            )
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> dict:
+    import stgjax
+    from stgjax import planner, scenarios, viz
+    from stgjax.baselines import frenet as mfp
+
+    cfg = stgjax.PlannerConfig(virtual_nodes=args.virtual_nodes)
+    if args.iters:
+        cfg = cfg.replace(iters=args.iters)
+    devices = jax.local_devices()[: args.devices] if args.devices else jax.local_devices()
+    print(f"devices: {len(devices)} x {devices[0].device_kind} ({jax.default_backend()})")
+
+    batches = {
+        d: scenarios.traffic(d, args.n_per_density, seed=args.seed, cache_path=args.cache)
+        for d in args.densities
+    }
+    all_sc = stgjax.stack([stgjax.index(b, i) for b in batches.values() for i in range(b.ego.shape[0])])
+    all_sc = all_sc.replace(meta=())
+    n = all_sc.ego.shape[0]
+    key = jax.random.key(args.seed)
+
+    # STG: one jit-compiled call over the whole batch, compile timed apart (AOT)
+    n_dev = min(len(devices), n)
+    pad = (-n) % n_dev
+    padded = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], pad, 0)]), all_sc) if pad else all_sc
+    fn = planner._batched(cfg, tuple(devices[:n_dev]), "map")
+    t0 = time.perf_counter()
+    compiled = fn.lower(padded, key).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    plans = jax.block_until_ready(compiled(padded, key))
+    stg_wall = time.perf_counter() - t0
+    plans = jax.tree.map(lambda x: x[:n], plans)
+
+    one = stgjax.index(all_sc, 0)
+    jax.block_until_ready(stgjax.plan(one, cfg, key))
+    batch1 = _timeit(lambda: stgjax.plan(one, cfg, key), 3)
+    few = cfg.replace(iters=args.replan_iters)
+    first = stgjax.plan(one, cfg, key)
+    jax.block_until_ready(stgjax.replan(one, few, first.params, first.opt_state))
+    replan = _timeit(lambda: stgjax.replan(one, few, first.params, first.opt_state), 10)
+
+    t0 = time.perf_counter()
+    mfp_plans = jax.block_until_ready(mfp.frenet_plan_batch(all_sc, cfg))
+    mfp_first = time.perf_counter() - t0
+    mfp_wall = _timeit(lambda: mfp.frenet_plan_batch(all_sc, cfg), 2)
+
+    per_all = {
+        "STG": _metrics_table(plans.positions, all_sc, cfg),
+        "MFP": _metrics_table(mfp_plans.positions, all_sc, cfg),
+        "SL2015": _metrics_table(all_sc.sl2015, all_sc, cfg),
+    }
+    per_all["MFP"]["feasible"] &= np.asarray(mfp_plans.found)
+
+    results, per_scenario, failures = {}, {}, []
+    out = Path(args.out)
+    start = 0
+    for density, b in batches.items():
+        k = b.ego.shape[0]
+        sl = slice(start, start + k)
+        per_scenario[density] = {
+            p: {name: per_all[p][name][sl].tolist() for name in (*METRICS, "feasible", "collision", "kinematic_ok")}
+            for p in PLANNERS
+        }
+        results[density] = {p: summarize({m: per_all[p][m][sl] for m in (*METRICS, "feasible")}) for p in PLANNERS}
+        for i in np.flatnonzero(~per_all["STG"]["feasible"][sl]):
+            cause = "collision" if per_all["STG"]["collision"][start + i] else "kinematic limit"
+            failures.append(dict(density=density, index=int(i), cause=cause))
+        start += k
+
+    if not args.no_figures:
+        values = {
+            d: {
+                p: {m: np.asarray(per_scenario[d][p][m])[np.asarray(per_scenario[d][p]["feasible"], bool)] for m in METRICS}
+                for p in PLANNERS
+            }
+            for d in batches
+        }
+        viz.save(viz.box_plots(values), out / "boxplots.png")
+        start = 0
+        for density, b in batches.items():
+            i = 0
+            viz.save(
+                viz.draw_scenario(
+                    stgjax.index(b, i),
+                    {"STG": plans.positions[start + i], "MFP": mfp_plans.positions[start + i],
+                     "SL2015": b.sl2015[i]},
+                    title=f"{density} density, scenario {i}",
+                ),  # fmt: skip
+                out / f"example_{density}.png",
+            )
+            start += b.ego.shape[0]
+        offsets = dict(zip(batches, np.cumsum([0] + [b.ego.shape[0] for b in batches.values()]), strict=False))
+        for f in failures:
+            j = offsets[f["density"]] + f["index"]
+            path = out / f"stg_failure_{f['density']}_{f['index']}.png"
+            viz.save(
+                viz.draw_scenario(
+                    stgjax.index(batches[f["density"]], f["index"]),
+                    {"STG": plans.positions[j], "SL2015": all_sc.sl2015[j]},
+                    title=f"STG failure ({f['cause']}): {f['density']} #{f['index']}",
+                ),
+                path,
+            )
+            f["figure"] = str(path)
+
+    report = {
+        "machine": {
+            "platform": platform.platform(),
+            "processor": _cpu_name(),
+            "cpu_count": os.cpu_count(),
+            "devices": len(devices[:n_dev]),
+            "device_kind": devices[0].device_kind,
+            "backend": jax.default_backend(),
+            "jax": jax.__version__,
+            "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        },
+        "config": {
+            "n_per_density": args.n_per_density,
+            "densities": list(args.densities),
+            "seed": args.seed,
+            "iters": cfg.optimiser.iters,
+            "virtual_nodes": cfg.virtual_nodes,
+            "replan_iters": args.replan_iters,
+            "planner": _asdict(cfg),
+        },
+        "results": results,
+        "timing": {
+            "compile_s": compile_s,
+            "stg_wall_s": stg_wall,
+            "plans_per_s": n / stg_wall,
+            "ms_per_optimiser_step": 1e3 * stg_wall * n_dev / n / cfg.optimiser.iters,
+            "batch1_latency_ms": 1e3 * batch1,
+            "replan_latency_ms": 1e3 * replan,
+            "mfp_wall_s": mfp_wall,
+            "mfp_first_call_s": mfp_first,
+            "mfp_candidates_per_s": float(np.sum(np.asarray(mfp_plans.n_candidates)) / mfp_wall),
+        },
+        "paper": PAPER,
+        "stg_failures": failures,
+        "per_scenario": per_scenario,
+    }
+    return report
+
+
+def _asdict(cfg) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def markdown(report: dict) -> str:
+    """The human-readable report."""
+    t, m = report["timing"], report["machine"]
+    lines = [
+        "# stgjax benchmark",
+        "",
+        f"{m['date']} · {m['processor']} · {m['cpu_count']} CPUs · {m['devices']} x "
+        f"{m['device_kind']} · jax {m['jax']}",
+        "",
+        f"{report['config']['n_per_density']} scenarios per density, seed "
+        f"{report['config']['seed']}, K = {report['config']['iters']} optimiser steps, "
+        f"virtual nodes: {report['config']['virtual_nodes']}. Medians over each planner's "
+        "successful plans.",
+        "",
+        table(report["results"]),
+        "",
+        "## Timing",
+        "",
+        f"- STG compile: {t['compile_s']:.1f} s; {sum(r['STG']['n'] for r in report['results'].values())} "
+        f"plans in {t['stg_wall_s']:.1f} s steady state ({t['plans_per_s']:.2f} plans/s, "
+        f"{t['ms_per_optimiser_step']:.1f} ms per optimiser step per device)",
+        f"- STG batch-1 latency: {t['batch1_latency_ms']:.0f} ms; warm replan "
+        f"({report['config']['replan_iters']} steps): {t['replan_latency_ms']:.1f} ms",
+        f"- MFP: {t['mfp_wall_s']:.2f} s steady state ({t['mfp_candidates_per_s']:.0f} "
+        f"candidates/s), first call {t['mfp_first_call_s']:.1f} s",
+        "",
+        "## STG failures",
+        "",
+    ]
+    if not report["stg_failures"]:
+        lines.append("None.")
+    for f in report["stg_failures"]:
+        lines.append(f"- {f['density']} #{f['index']}: {f['cause']} ({f.get('figure', '')})")
+    return "\n".join(lines) + "\n"
+
+
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m stgjax.bench", description=__doc__.split("\n")[0])
+    parser.add_argument("--n-per-density", type=int, default=100)
+    parser.add_argument("--iters", type=int, default=None, help="optimiser steps K (default: config)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--densities", default="low,medium,high")
+    parser.add_argument("--virtual-nodes", choices=("kinematic", "paper"), default="kinematic")
+    parser.add_argument("--devices", type=int, default=None, help="local devices (default: all; 2 on a CPU)")
+    parser.add_argument("--replan-iters", type=int, default=5)
+    parser.add_argument("--quick", action="store_true", help="a small run for smoke tests")
+    parser.add_argument("--json", default=None, help="write the results as JSON here")
+    parser.add_argument("--out", default="results", help="report and figures folder")
+    parser.add_argument("--cache", default=None, help="scenario cache folder")
+    parser.add_argument("--no-figures", action="store_true")
+    args = parser.parse_args(argv)
+    args.densities = [d.strip() for d in args.densities.split(",") if d.strip()]
+    if args.quick:
+        args.n_per_density = min(args.n_per_density, 3)
+        args.iters = args.iters or 3
+        args.replan_iters = min(args.replan_iters, 2)
+    from stgjax.scenarios import DENSITIES
+
+    for d in args.densities:
+        if d not in DENSITIES:
+            parser.error(f"--densities: unknown density {d!r}; use {', '.join(DENSITIES)}")
+    if args.n_per_density <= 0:
+        parser.error("--n-per-density must be positive")
+    if args.iters is not None and args.iters <= 0:
+        parser.error("--iters must be positive")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    _set_devices(args.devices)
+    t0 = time.perf_counter()
+    report = run(args)
+    report["timing"]["total_s"] = time.perf_counter() - t0
+    print(table(report["results"]))
+    print(markdown(report).split("## Timing", 1)[1])
+    out = Path(args.out)
+    _atomic_write(out / "report.md", markdown(report))
+    text = json.dumps(report, indent=1, default=lambda x: None)
+    _atomic_write(out / "bench.json", text)
+    if args.json:
+        _atomic_write(Path(args.json), text)
+    print(f"wrote {out / 'report.md'}" + (f" and {args.json}" if args.json else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,135 @@
+"""Matplotlib figures: metric box plots and scenarios drawn in Cartesian coordinates.
+
+Figures are written atomically (a temporary file, then a rename).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Polygon  # noqa: E402
+
+from stgjax import frenet  # noqa: E402
+from stgjax.types import Scenario  # noqa: E402
+
+COLORS = {"STG": "tab:blue", "MFP": "tab:orange", "SL2015": "tab:green"}
+
+
+def save(fig, path: str | Path) -> Path:
+    """Writes ``fig`` to ``path`` atomically and closes it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def box_plots(
+    values: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]],
+    metrics: Sequence[tuple[str, str]] = (
+        ("discomfort", "Discomfort [m/s³]"),
+        ("risk", "Risk"),
+        ("distance", "Longitudinal distance [m]"),
+    ),
+):
+    """Box plots of each metric per density and planner.
+
+    Args:
+      values: ``values[density][planner][metric]`` -> 1-D array over the
+        successful plans.
+    """
+    densities = list(values)
+    planners = list(next(iter(values.values())))
+    fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 4))
+    width = 0.8 / len(planners)
+    for ax, (name, label) in zip(np.atleast_1d(axes), metrics, strict=True):
+        for j, planner in enumerate(planners):
+            data = [np.asarray(values[d][planner][name]) for d in densities]
+            pos = np.arange(len(densities)) + (j - (len(planners) - 1) / 2) * width
+            bp = ax.boxplot(
+                [x if x.size else [np.nan] for x in data], positions=pos, widths=width * 0.9,
+                patch_artist=True, showfliers=False,
+            )  # fmt: skip
+            for box in bp["boxes"]:
+                box.set_facecolor(COLORS.get(planner, "grey"))
+                box.set_alpha(0.6)
+        ax.set_xticks(np.arange(len(densities)), densities)
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
+    handles = [plt.Rectangle((0, 0), 1, 1, color=COLORS.get(p, "grey"), alpha=0.6) for p in planners]
+    fig.legend(handles, planners, loc="upper center", ncol=len(planners))
+    return fig
+
+
+def _rectangle(xy: np.ndarray, heading: float, size: np.ndarray) -> np.ndarray:
+    c, s = np.cos(heading), np.sin(heading)
+    half = np.asarray(size) / 2
+    corners = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * half
+    return xy + corners @ np.array([[c, s], [-s, c]])
+
+
+def draw_scenario(
+    scenario: Scenario,
+    plans: Mapping[str, np.ndarray],
+    title: str = "",
+    every: int = 10,
+):
+    """One scenario in Cartesian coordinates: the road, the actors (grey
+    rectangles every ``every`` steps, darker later) and each plan's ego.
+
+    Args:
+      scenario: one (unbatched) scenario.
+      plans: planner name -> (N+1, 2) Frenet positions.
+    """
+    path = scenario.reference_path
+    n1 = scenario.actors.shape[0]
+    ego_s = np.asarray(scenario.ego[0])
+    s_grid = np.linspace(ego_s - 60, ego_s + 160, 100)
+    fig, ax = plt.subplots(figsize=(12, 3.2))
+    centres = np.asarray(scenario.lane_centers)[np.asarray(scenario.lane_valid)]
+    half = float(scenario.lane_width) / 2
+    edges = sorted({*(centres - half), *(centres + half)})
+    for d in edges:
+        xy = np.asarray(frenet.to_cartesian(np.stack([s_grid, np.full_like(s_grid, d)], 1), path))
+        outer = d in (min(edges), max(edges))
+        ax.plot(xy[:, 0], xy[:, 1], color="k", lw=1.2 if outer else 0.6, ls="-" if outer else "--")
+    actors = np.asarray(scenario.actors)
+    valid = np.asarray(scenario.actor_valid)
+    sizes = np.asarray(scenario.actor_size)
+    for k in range(0, n1, every):
+        shade = 0.35 + 0.5 * k / (n1 - 1)
+        for a in np.flatnonzero(valid[k]):
+            xy = np.asarray(frenet.to_cartesian(actors[k, a], path))
+            h = float(frenet.heading(actors[k, a, 0], path))
+            ax.add_patch(Polygon(_rectangle(xy, h, sizes[a]), closed=True, fc=str(1 - shade), ec="k", lw=0.3))
+    for name, positions in plans.items():
+        xy = np.asarray(frenet.to_cartesian(np.asarray(positions), path))
+        color = COLORS.get(name, None)
+        ax.plot(xy[:, 0], xy[:, 1], color=color, lw=1.8, label=name)
+        for k in range(0, n1, every):
+            h = float(frenet.heading(np.asarray(positions)[k, 0], path))
+            ax.add_patch(
+                Polygon(_rectangle(xy[k], h, np.asarray(scenario.ego_size)), closed=True,
+                        fc="none", ec=color, lw=1.0)
+            )  # fmt: skip
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title)
+    ax.legend(loc="upper left", fontsize=8)
+    return fig
