@@ -134,19 +134,35 @@ def run(args: argparse.Namespace) -> dict:
     devices = jax.local_devices()[: args.devices] if args.devices else jax.local_devices()
     print(f"devices: {len(devices)} x {devices[0].device_kind} ({jax.default_backend()})")
 
+    phases: dict[str, float] = {}
+    tick = time.perf_counter()
+
+    def phase(name):
+        nonlocal tick
+        now = time.perf_counter()
+        phases[name] = now - tick
+        tick = now
+
     batches = {
         d: scenarios.traffic(d, args.n_per_density, seed=args.seed, cache_path=args.cache)
         for d in args.densities
     }
-    all_sc = stgjax.stack([stgjax.index(b, i) for b in batches.values() for i in range(b.ego.shape[0])])
+    all_sc = stgjax.stack(
+        [stgjax.index(b, i) for b in batches.values() for i in range(b.ego.shape[0])]
+    )
     all_sc = all_sc.replace(meta=())
     n = all_sc.ego.shape[0]
+    phase("scenarios")
     key = jax.random.key(args.seed)
 
     # STG: one jit-compiled call over the whole batch, compile timed apart (AOT)
     n_dev = min(len(devices), n)
     pad = (-n) % n_dev
-    padded = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], pad, 0)]), all_sc) if pad else all_sc
+    padded = (
+        jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], pad, 0)]), all_sc)
+        if pad
+        else all_sc
+    )
     fn = planner._batched(cfg, tuple(devices[:n_dev]), "map")
     t0 = time.perf_counter()
     compiled = fn.lower(padded, key).compile()
@@ -155,6 +171,7 @@ def run(args: argparse.Namespace) -> dict:
     plans = jax.block_until_ready(compiled(padded, key))
     stg_wall = time.perf_counter() - t0
     plans = jax.tree.map(lambda x: x[:n], plans)
+    phase("stg_batch")
 
     one = stgjax.index(all_sc, 0)
     jax.block_until_ready(stgjax.plan(one, cfg, key))
@@ -163,11 +180,13 @@ def run(args: argparse.Namespace) -> dict:
     first = stgjax.plan(one, cfg, key)
     jax.block_until_ready(stgjax.replan(one, few, first.params, first.opt_state))
     replan = _timeit(lambda: stgjax.replan(one, few, first.params, first.opt_state), 10)
+    phase("stg_latency")
 
     t0 = time.perf_counter()
     mfp_plans = jax.block_until_ready(mfp.frenet_plan_batch(all_sc, cfg))
     mfp_first = time.perf_counter() - t0
     mfp_wall = _timeit(lambda: mfp.frenet_plan_batch(all_sc, cfg), 2)
+    phase("mfp")
 
     per_all = {
         "STG": _metrics_table(plans.positions, all_sc, cfg),
@@ -175,6 +194,7 @@ def run(args: argparse.Namespace) -> dict:
         "SL2015": _metrics_table(all_sc.sl2015, all_sc, cfg),
     }
     per_all["MFP"]["feasible"] &= np.asarray(mfp_plans.found)
+    phase("metrics")
 
     results, per_scenario, failures = {}, {}, []
     out = Path(args.out)
@@ -183,10 +203,15 @@ def run(args: argparse.Namespace) -> dict:
         k = b.ego.shape[0]
         sl = slice(start, start + k)
         per_scenario[density] = {
-            p: {name: per_all[p][name][sl].tolist() for name in (*METRICS, "feasible", "collision", "kinematic_ok")}
+            p: {
+                name: per_all[p][name][sl].tolist()
+                for name in (*METRICS, "feasible", "collision", "kinematic_ok")
+            }
             for p in PLANNERS
         }
-        results[density] = {p: summarize({m: per_all[p][m][sl] for m in (*METRICS, "feasible")}) for p in PLANNERS}
+        results[density] = {
+            p: summarize({m: per_all[p][m][sl] for m in (*METRICS, "feasible")}) for p in PLANNERS
+        }
         for i in np.flatnonzero(~per_all["STG"]["feasible"][sl]):
             cause = "collision" if per_all["STG"]["collision"][start + i] else "kinematic limit"
             failures.append(dict(density=density, index=int(i), cause=cause))
@@ -195,7 +220,12 @@ def run(args: argparse.Namespace) -> dict:
     if not args.no_figures:
         values = {
             d: {
-                p: {m: np.asarray(per_scenario[d][p][m])[np.asarray(per_scenario[d][p]["feasible"], bool)] for m in METRICS}
+                p: {
+                    m: np.asarray(per_scenario[d][p][m])[
+                        np.asarray(per_scenario[d][p]["feasible"], bool)
+                    ]
+                    for m in METRICS
+                }
                 for p in PLANNERS
             }
             for d in batches
@@ -207,14 +237,19 @@ def run(args: argparse.Namespace) -> dict:
             viz.save(
                 viz.draw_scenario(
                     stgjax.index(b, i),
-                    {"STG": plans.positions[start + i], "MFP": mfp_plans.positions[start + i],
-                     "SL2015": b.sl2015[i]},
+                    {
+                        "STG": plans.positions[start + i],
+                        "MFP": mfp_plans.positions[start + i],
+                        "SL2015": b.sl2015[i],
+                    },
                     title=f"{density} density, scenario {i}",
                 ),  # fmt: skip
                 out / f"example_{density}.png",
             )
             start += b.ego.shape[0]
-        offsets = dict(zip(batches, np.cumsum([0] + [b.ego.shape[0] for b in batches.values()]), strict=False))
+        offsets = dict(
+            zip(batches, np.cumsum([0] + [b.ego.shape[0] for b in batches.values()]), strict=False)
+        )
         for f in failures:
             j = offsets[f["density"]] + f["index"]
             path = out / f"stg_failure_{f['density']}_{f['index']}.png"
@@ -228,6 +263,7 @@ def run(args: argparse.Namespace) -> dict:
             )
             f["figure"] = str(path)
 
+    phase("figures")
     report = {
         "machine": {
             "platform": platform.platform(),
@@ -259,6 +295,8 @@ def run(args: argparse.Namespace) -> dict:
             "mfp_wall_s": mfp_wall,
             "mfp_first_call_s": mfp_first,
             "mfp_candidates_per_s": float(np.sum(np.asarray(mfp_plans.n_candidates)) / mfp_wall),
+            "stg_restarted": int(np.sum(np.asarray(plans.attempts) > 1)),
+            "phases_s": phases,
         },
         "paper": PAPER,
         "stg_failures": failures,
@@ -284,6 +322,7 @@ def _cpu_name() -> str:
 def markdown(report: dict) -> str:
     """The human-readable report."""
     t, m = report["timing"], report["machine"]
+    n_plans = sum(r["STG"]["n"] for r in report["results"].values())
     lines = [
         "# stgjax benchmark",
         "",
@@ -299,7 +338,7 @@ def markdown(report: dict) -> str:
         "",
         "## Timing",
         "",
-        f"- STG compile: {t['compile_s']:.1f} s; {sum(r['STG']['n'] for r in report['results'].values())} "
+        f"- STG compile: {t['compile_s']:.1f} s; {n_plans} "
         f"plans in {t['stg_wall_s']:.1f} s steady state ({t['plans_per_s']:.2f} plans/s, "
         f"{t['ms_per_optimiser_step']:.1f} ms per optimiser step per device)",
         f"- STG batch-1 latency: {t['batch1_latency_ms']:.0f} ms; warm replan "
@@ -318,13 +357,19 @@ def markdown(report: dict) -> str:
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m stgjax.bench", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m stgjax.bench", description=__doc__.split("\n")[0]
+    )
     parser.add_argument("--n-per-density", type=int, default=100)
-    parser.add_argument("--iters", type=int, default=None, help="optimiser steps K (default: config)")
+    parser.add_argument(
+        "--iters", type=int, default=None, help="optimiser steps K (default: config)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--densities", default="low,medium,high")
     parser.add_argument("--virtual-nodes", choices=("kinematic", "paper"), default="kinematic")
-    parser.add_argument("--devices", type=int, default=None, help="local devices (default: all; 2 on a CPU)")
+    parser.add_argument(
+        "--devices", type=int, default=None, help="local devices (default: all; 2 on a CPU)"
+    )
     parser.add_argument("--replan-iters", type=int, default=5)
     parser.add_argument("--quick", action="store_true", help="a small run for smoke tests")
     parser.add_argument("--json", default=None, help="write the results as JSON here")

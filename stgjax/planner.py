@@ -199,12 +199,38 @@ def _optimise(params: Any, opt_state: Any, scenario: Scenario, cfg: PlannerConfi
         best_iter=best["it"],
         params=best["params"],
         opt_state=s,
+        attempts=jnp.int32(1),
     )
 
 
 def _plan_one(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> Plan:
-    params, opt_state = _init(scenario, cfg, key)
-    return _optimise(params, opt_state, scenario, cfg)
+    """Optimises from ``key``'s weights; while no feasible iterate is found,
+    restarts from ``fold_in(key, r)``, r = 1..restarts, keeping the best plan.
+
+    Under ``lax.map`` a restart costs only the scenarios that need it.
+    """
+
+    def attempt(k):
+        params, opt_state = _init(scenario, cfg, k)
+        return _optimise(params, opt_state, scenario, cfg)
+
+    first = attempt(key)
+    if cfg.optimiser.restarts == 0:
+        return first
+
+    def needed(carry):
+        r, plan = carry
+        return (~plan.feasible) & (r <= cfg.optimiser.restarts)
+
+    def again(carry):
+        r, plan = carry
+        new = attempt(jax.random.fold_in(key, r))
+        new = new.replace(attempts=jnp.int32(r + 1))
+        better = new.feasible | (~plan.feasible & (new.loss < plan.loss))
+        return r + 1, jax.tree.map(lambda a, b: jnp.where(better, a, b), new, plan)
+
+    _, plan = jax.lax.while_loop(needed, again, (jnp.int32(1), first))
+    return plan
 
 
 _plan_jit = jax.jit(_plan_one, static_argnames="cfg")

@@ -121,14 +121,19 @@ class OptimiserConfig:
       iters: K, Adam steps inside the jitted plan.
       learning_rate: Adam step size.
       clip_norm: global gradient-norm clip applied before Adam.
+      restarts: when no iterate is feasible, re-initialise the weights (from
+        ``fold_in(key, r)``) and optimise again, at most this many times.
     """
 
     iters: int = 30
     learning_rate: float = 1e-2
     clip_norm: float = 10.0
+    restarts: int = 2
 
     def __post_init__(self):
         _positive(self, "iters")
+        if not isinstance(self.restarts, int) or self.restarts < 0:
+            raise ValueError(f"OptimiserConfig.restarts={self.restarts} must be an int >= 0")
         _positive(self, "learning_rate")
         _positive(self, "clip_norm")
 
@@ -410,6 +415,7 @@ class Plan:
         final weights).
       params: the network weights that produced the plan (for warm starts).
       opt_state: the optimiser state after the last step (for warm starts).
+      attempts: () int32, initialisations tried (1 + restarts used).
     """
 
     positions: jax.Array
@@ -423,6 +429,7 @@ class Plan:
     best_iter: jax.Array
     params: Any
     opt_state: Any
+    attempts: jax.Array
 
 
 @flax.struct.dataclass

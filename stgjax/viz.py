@@ -21,6 +21,7 @@ from stgjax import frenet  # noqa: E402
 from stgjax.types import Scenario  # noqa: E402
 
 COLORS = {"STG": "tab:blue", "MFP": "tab:orange", "SL2015": "tab:green"}
+LATERAL_STRETCH = 3.0  # a 200 m stretch of a 10 m road is unreadable at true scale
 
 
 def save(fig, path: str | Path) -> Path:
@@ -71,7 +72,9 @@ def box_plots(
         ax.set_xticks(np.arange(len(densities)), densities)
         ax.set_title(label)
         ax.grid(alpha=0.3)
-    handles = [plt.Rectangle((0, 0), 1, 1, color=COLORS.get(p, "grey"), alpha=0.6) for p in planners]
+    handles = [
+        plt.Rectangle((0, 0), 1, 1, color=COLORS.get(p, "grey"), alpha=0.6) for p in planners
+    ]
     fig.legend(handles, planners, loc="upper center", ncol=len(planners))
     return fig
 
@@ -100,7 +103,7 @@ def draw_scenario(
     n1 = scenario.actors.shape[0]
     ego_s = np.asarray(scenario.ego[0])
     s_grid = np.linspace(ego_s - 60, ego_s + 160, 100)
-    fig, ax = plt.subplots(figsize=(12, 3.2))
+    fig, ax = plt.subplots(figsize=(13, 4))
     centres = np.asarray(scenario.lane_centers)[np.asarray(scenario.lane_valid)]
     half = float(scenario.lane_width) / 2
     edges = sorted({*(centres - half), *(centres + half)})
@@ -116,7 +119,9 @@ def draw_scenario(
         for a in np.flatnonzero(valid[k]):
             xy = np.asarray(frenet.to_cartesian(actors[k, a], path))
             h = float(frenet.heading(actors[k, a, 0], path))
-            ax.add_patch(Polygon(_rectangle(xy, h, sizes[a]), closed=True, fc=str(1 - shade), ec="k", lw=0.3))
+            ax.add_patch(
+                Polygon(_rectangle(xy, h, sizes[a]), closed=True, fc=str(1 - shade), ec="k", lw=0.3)
+            )
     for name, positions in plans.items():
         xy = np.asarray(frenet.to_cartesian(np.asarray(positions), path))
         color = COLORS.get(name, None)
@@ -127,9 +132,9 @@ def draw_scenario(
                 Polygon(_rectangle(xy[k], h, np.asarray(scenario.ego_size)), closed=True,
                         fc="none", ec=color, lw=1.0)
             )  # fmt: skip
-    ax.set_aspect("equal")
+    ax.set_aspect(LATERAL_STRETCH)
     ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
+    ax.set_ylabel(f"y [m] (stretched x{LATERAL_STRETCH:g})")
     ax.set_title(title)
     ax.legend(loc="upper left", fontsize=8)
     return fig

@@ -1,0 +1,116 @@
+"""STG planner throughput on synthetic scenarios: compile time apart from steady state.
+
+    python benchmarks/planner_throughput.py [--batches 1,30,300] [--iters 30]
+
+Reports, per attention kernel and batch size: compile time, steady-state wall
+time, plans/s, ms per optimiser step (per device) and peak resident memory,
+plus the warm-replan latency. Splits batches over 2 host devices unless
+XLA_FLAGS says otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def synthetic(n: int, seed: int = 0):
+    import stgjax
+
+    rng = np.random.default_rng(seed)
+    t = np.arange(51) * 0.1
+    out = []
+    for _ in range(n):
+        k = int(rng.integers(1, 21))
+        lane = rng.choice([-3.2, 0.0, 3.2], k)
+        s0 = rng.uniform(-80, 120, k)
+        s0 = np.where(np.abs(s0) < 15, s0 + 30, s0)
+        v = rng.uniform(14, 22, k)
+        actors = np.stack([s0[None] + v[None] * t[:, None], np.broadcast_to(lane, (51, k))], -1)
+        out.append(
+            stgjax.make_scenario([0.0, 0.0, rng.uniform(15, 22), 0.0], actors, np.tile(v, (51, 1)))
+        )
+    return stgjax.stack(out).replace(meta=())
+
+
+def measure(cfg, batch, devices) -> dict:
+    from stgjax import planner
+
+    n = batch.ego.shape[0]
+    n_dev = min(len(devices), n)
+    pad = (-n) % n_dev
+    if pad:
+        batch = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], pad, 0)]), batch)
+    fn = planner._batched(cfg, tuple(devices[:n_dev]), "map")
+    key = jax.random.key(0)
+    t0 = time.perf_counter()
+    compiled = fn.lower(batch, key).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(batch, key))  # warm
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(batch, key))
+    wall = time.perf_counter() - t0
+    return dict(
+        n=n, devices=n_dev, compile_s=compile_s, wall_s=wall, plans_per_s=n / wall,
+        ms_per_step=1e3 * wall * n_dev / (n + pad) / cfg.optimiser.iters,
+        peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    )  # fmt: skip
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--batches", default="1,30,300")
+    parser.add_argument("--iters", type=int, default=30)
+    parser.add_argument("--kernels", default="dense,segment")
+    parser.add_argument("--kernel-batch", type=int, default=30)
+    args = parser.parse_args()
+    if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        jax.config.update("jax_num_cpu_devices", 2)
+    import stgjax
+
+    devices = jax.local_devices()
+    print(
+        f"{len(devices)} x {devices[0].device_kind}, jax {jax.__version__}, {os.cpu_count()} CPUs"
+    )
+    base = stgjax.PlannerConfig().replace(iters=args.iters)
+    print(
+        "| kernel | batch | devices | compile [s] | wall [s] | plans/s | ms/step | peak RSS [MB] |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for kernel in args.kernels.split(","):
+        cfg = dataclasses.replace(base, model=dataclasses.replace(base.model, attention=kernel))
+        sizes = (
+            [int(b) for b in args.batches.split(",")] if kernel == "dense" else [args.kernel_batch]
+        )
+        for b in sizes:
+            r = measure(cfg, synthetic(b), devices)
+            print(
+                f"| {kernel} | {b} | {r['devices']} | {r['compile_s']:.1f} | {r['wall_s']:.2f} "
+                f"| {r['plans_per_s']:.2f} | {r['ms_per_step']:.1f} | {r['peak_rss_mb']:.0f} |"
+            )
+    one = jax.tree.map(lambda x: x[0], synthetic(1))
+    first = stgjax.plan(one, base)
+    for iters in (1, 5):
+        few = base.replace(iters=iters)
+        jax.block_until_ready(stgjax.replan(one, few, first.params, first.opt_state))
+        times = []
+        for _ in range(10):
+            t0 = time.perf_counter()
+            jax.block_until_ready(stgjax.replan(one, few, first.params, first.opt_state))
+            times.append(time.perf_counter() - t0)
+        print(f"warm replan, {iters} step(s): {1e3 * np.median(times):.1f} ms (median of 10)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

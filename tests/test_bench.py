@@ -1,0 +1,103 @@
+"""The benchmark end to end (``--quick``) and sharding over forced host devices."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stgjax import bench
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("bench")
+    out = subprocess.run(
+        [sys.executable, "-m", "stgjax.bench", "--quick", "--json", str(tmp / "b.json"),
+         "--out", str(tmp / "out"), "--cache", str(tmp / "cache")],
+        capture_output=True, text=True, timeout=1500,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads((tmp / "b.json").read_text()), out.stdout, tmp
+
+
+def test_quick_json_matches_the_schema(quick):
+    report, stdout, tmp = quick
+    assert set(report) >= {"machine", "config", "results", "timing", "per_scenario"}
+    assert {"platform", "devices", "jax"} <= set(report["machine"])
+    assert {"n_per_density", "iters"} <= set(report["config"])
+    for key in ("compile_s", "stg_wall_s", "plans_per_s", "batch1_latency_ms",
+                "replan_latency_ms", "mfp_wall_s"):  # fmt: skip
+        assert report["timing"][key] > 0
+    assert list(report["results"]) == ["low", "medium", "high"]
+    for per in report["results"].values():
+        assert list(per) == ["STG", "MFP", "SL2015"]
+        for r in per.values():
+            assert {
+                "n",
+                "success_rate",
+                "discomfort_median",
+                "risk_median",
+                "distance_median",
+            } <= set(r)
+    # the printed table has every density and planner
+    for density in ("low", "medium", "high"):
+        for planner in ("STG", "MFP", "SL2015"):
+            assert f"| {density} | {planner} |" in stdout
+    assert (tmp / "out" / "report.md").exists() and (tmp / "out" / "boxplots.png").exists()
+
+
+def test_summary_is_recomputed_from_per_scenario_metrics(quick):
+    report = quick[0]
+    for density, per in report["per_scenario"].items():
+        for planner, m in per.items():
+            ok = np.asarray(m["feasible"], bool)
+            got = report["results"][density][planner]
+            assert got["n"] == ok.size == 3
+            assert got["success_rate"] == pytest.approx(ok.mean())
+            for name in ("discomfort", "risk", "distance"):
+                x = np.asarray(m[name])[ok]
+                want = float(np.median(x)) if x.size else None
+                assert got[f"{name}_median"] == (pytest.approx(want) if want is not None else None)
+
+
+def test_summarize_by_hand():
+    per = dict(
+        feasible=np.array([True, False, True, True]),
+        discomfort=np.array([1.0, 100.0, 3.0, 2.0]),
+        risk=np.array([0.0, 0.0, 0.0, 4.0]),
+        distance=np.array([10.0, 0.0, 30.0, 20.0]),
+    )
+    s = bench.summarize(per)
+    assert s["success_rate"] == 0.75 and s["discomfort_median"] == 2.0
+    assert s["distance_mean"] == 20.0 and s["distance_iqr"] == 10.0  # 25 - 15
+
+
+SHARD_SCRIPT = textwrap.dedent(
+    """
+    import sys
+    sys.path.insert(0, {tests!r})
+    import jax, numpy as np, stgjax
+    from conftest import SMALL, traffic_scenario
+    assert len(jax.devices()) == 2, jax.devices()
+    batch = stgjax.stack([traffic_scenario(s) for s in range(60, 65)])  # 5: padded to 6
+    one = stgjax.plan_batch(batch, SMALL, devices=1)
+    two = stgjax.plan_batch(batch, SMALL, devices=2)
+    np.testing.assert_allclose(one.positions, two.positions, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(one.feasible, two.feasible)
+    print("ok")
+    """
+)
+
+
+def test_two_forced_host_devices_give_the_same_plans():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    script = SHARD_SCRIPT.format(tests=str(Path(__file__).parent))
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=900
+    )
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-3000:]
