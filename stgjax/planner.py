@@ -204,32 +204,34 @@ def _optimise(params: Any, opt_state: Any, scenario: Scenario, cfg: PlannerConfi
 
 
 def _plan_one(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> Plan:
-    """Optimises from ``key``'s weights; while no feasible iterate is found,
-    restarts from ``fold_in(key, r)``, r = 1..restarts, keeping the best plan.
+    """Optimises from the weights of ``fold_in(key, 0)``; while no iterate is
+    feasible, restarts from ``fold_in(key, r)``, r = 1..restarts, keeping the
+    best plan (feasible first, then the lower loss).
 
-    Under ``lax.map`` a restart costs only the scenarios that need it.
+    One loop holds the single copy of the optimisation (compile time); under
+    ``lax.map`` a restart costs only the scenarios that need it.
     """
 
-    def attempt(k):
-        params, opt_state = _init(scenario, cfg, k)
-        return _optimise(params, opt_state, scenario, cfg)
-
-    first = attempt(key)
-    if cfg.optimiser.restarts == 0:
-        return first
+    def attempt(r):
+        params, opt_state = _init(scenario, cfg, jax.random.fold_in(key, r))
+        return _optimise(params, opt_state, scenario, cfg).replace(attempts=r + 1)
 
     def needed(carry):
         r, plan = carry
-        return (~plan.feasible) & (r <= cfg.optimiser.restarts)
+        return (r == 0) | ((~plan.feasible) & (r <= cfg.optimiser.restarts))
 
     def again(carry):
         r, plan = carry
-        new = attempt(jax.random.fold_in(key, r))
-        new = new.replace(attempts=jnp.int32(r + 1))
-        better = new.feasible | (~plan.feasible & (new.loss < plan.loss))
+        new = attempt(r)
+        better = (new.feasible & ~plan.feasible) | (
+            (new.feasible == plan.feasible) & (new.loss < plan.loss)
+        )
         return r + 1, jax.tree.map(lambda a, b: jnp.where(better, a, b), new, plan)
 
-    _, plan = jax.lax.while_loop(needed, again, (jnp.int32(1), first))
+    shapes = jax.eval_shape(attempt, jnp.int32(0))
+    empty = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    empty = empty.replace(loss=jnp.float32(jnp.inf), feasible=jnp.bool_(False))
+    _, plan = jax.lax.while_loop(needed, again, (jnp.int32(0), empty))
     return plan
 
 
@@ -263,7 +265,8 @@ def plan(
     Args:
       scenario: one ``Scenario`` (no leading axis).
       cfg: the frozen ``PlannerConfig`` (default ``PlannerConfig()``).
-      key: PRNG key of the weight initialisation (default ``key(0)``).
+      key: PRNG key; attempt r initialises the weights from ``fold_in(key, r)``
+        (default ``key(0)``).
 
     Returns:
       ``Plan`` with positions (N+1, 2), velocities, attention (N, A), loss,
