@@ -63,6 +63,7 @@ def _build(name: str, nodes: str, edges: str, connections: str, cache_dir: Path)
         fd, partial = tempfile.mkstemp(dir=out.parent, suffix=".part")
         os.close(fd)
         os.replace(tmp / "out.net.xml", partial)
+        os.chmod(partial, 0o644)  # mkstemp makes 0600 files
         os.replace(partial, out)
     return out
 
