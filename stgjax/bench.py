@@ -148,10 +148,9 @@ def run(args: argparse.Namespace) -> dict:
         d: scenarios.traffic(d, args.n_per_density, seed=args.seed, cache_path=args.cache)
         for d in args.densities
     }
-    all_sc = stgjax.stack(
-        [stgjax.index(b, i) for b in batches.values() for i in range(b.ego.shape[0])]
+    all_sc = jax.tree.map(
+        lambda *x: np.concatenate(x), *[b.replace(meta=()) for b in batches.values()]
     )
-    all_sc = all_sc.replace(meta=())
     n = all_sc.ego.shape[0]
     phase("scenarios")
     key = jax.random.key(args.seed)
