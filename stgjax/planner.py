@@ -275,7 +275,12 @@ def plan(
     cfg = PlannerConfig() if cfg is None else cfg
     _check_config(cfg)
     _check_scenario(scenario, cfg, batched=False)
-    return _plan_jit(scenario.replace(meta=()), cfg, _default_key(key))
+    # the body of plan_batch's lax.map, so that plan() and plan_batch() agree to
+    # the bit: Adam's normalised steps amplify float differences of two
+    # differently compiled programs into different plans
+    one = jax.tree.map(lambda x: x[None], scenario.replace(meta=()))
+    out = _batched(cfg, (jax.local_devices()[0],), "map")(one, _default_key(key))
+    return jax.tree.map(lambda x: x[0], out)
 
 
 def replan(scenario: Scenario, cfg: PlannerConfig, params: Any, opt_state: Any) -> Plan:
@@ -347,3 +352,96 @@ def plan_batch(
         batch = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), batch)
     out = _batched(cfg, tuple(local[:n_dev]), mode)(batch, _default_key(key))
     return jax.tree.map(lambda x: x[:n], out) if pad else out
+
+
+@flax.struct.dataclass
+class Drive:
+    """A closed-loop, receding-horizon run.
+
+    Attributes:
+      positions: (T+1, 2) executed (s, d) [m]; velocities: (T+1, 2) [m/s].
+      attention: (T, A) ego<-actor attention of the plan each step came from.
+      feasible: (R,) bool, each replan's plan was feasible.
+      replan_ms: (R,) wall time of each (re)plan [ms].
+    """
+
+    positions: jax.Array
+    velocities: jax.Array
+    attention: jax.Array
+    feasible: jax.Array
+    replan_ms: jax.Array
+
+
+def window(task: Scenario, k0: int, state: jax.Array, accel: jax.Array, horizon: int) -> Scenario:
+    """The planner's scenario at step ``k0`` of a longer recording: actors of
+    k0..k0+horizon, the ego at ``state`` (4,) with ``accel`` (2,)."""
+    sl = slice(k0, k0 + horizon + 1)
+    return task.replace(
+        ego=jnp.asarray(state, jnp.float32),
+        ego_accel=jnp.asarray(accel, jnp.float32),
+        actors=task.actors[sl],
+        actor_speed=task.actor_speed[sl],
+        actor_valid=task.actor_valid[sl],
+        sl2015=task.sl2015[sl],
+        meta=(),
+    )
+
+
+def drive(
+    task: Scenario,
+    cfg: PlannerConfig | None = None,
+    key: jax.Array | None = None,
+    *,
+    execute: int = 5,
+    replan_iters: int = 5,
+) -> Drive:
+    """Receding-horizon driving along a recording longer than the horizon.
+
+    Plans from scratch once, then every ``execute`` steps warm-starts from the
+    previous weights (``replan`` with ``replan_iters`` steps) on the next
+    window, and executes the first ``execute`` steps of each plan. The actors
+    replay their recording (they do not react to the ego).
+
+    Args:
+      task: a ``Scenario`` covering T > horizon steps (``scenarios.merge()``).
+    """
+    import time
+
+    cfg = PlannerConfig() if cfg is None else cfg
+    _check_config(cfg)
+    n = cfg.horizon
+    total = task.actors.shape[0] - 1
+    if total < n:
+        raise ValueError(f"task covers {total} steps, fewer than the horizon {n}")
+    if not 1 <= execute <= n:
+        raise ValueError(f"execute={execute} must be in 1..{n}")
+    few = cfg.replace(iters=replan_iters)
+    state, accel = task.ego, task.ego_accel
+    positions, velocities, attention, feasible, times = [task.ego[None, :2]], [], [], [], []
+    velocities.append(task.ego[None, 2:])
+    params = opt_state = None
+    k = 0
+    while k + n <= total:
+        scene = window(task, k, state, accel, n)
+        t0 = time.perf_counter()
+        if params is None:
+            p = plan(scene, cfg, key)
+        else:
+            p = replan(scene, few, params, opt_state)
+        jax.block_until_ready(p.positions)
+        times.append(1e3 * (time.perf_counter() - t0))
+        params, opt_state = p.params, p.opt_state
+        positions.append(p.positions[1 : execute + 1])
+        velocities.append(p.velocities[1 : execute + 1])
+        attention.append(p.attention[:execute])
+        feasible.append(p.feasible)
+        state = jnp.concatenate([p.positions[execute], p.velocities[execute]])
+        accel = p.accelerations[execute]
+        k += execute
+    return Drive(
+        positions=jnp.concatenate(positions),
+        velocities=jnp.concatenate(velocities),
+        attention=jnp.concatenate(attention),
+        feasible=jnp.stack(feasible),
+        replan_ms=jnp.asarray(times),
+    )
