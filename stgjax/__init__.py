@@ -10,7 +10,7 @@ Public API (re-exports only)::
 
 from stgjax import baselines, frenet, potentials, scenarios
 from stgjax.metrics import evaluate
-from stgjax.planner import init, plan, plan_batch, replan, rollout
+from stgjax.planner import drive, init, plan, plan_batch, replan, rollout
 from stgjax.types import (
     DTT,
     FSPS,
@@ -41,6 +41,7 @@ __all__ = [
     "Scenario",
     "Tolerance",
     "baselines",
+    "drive",
     "evaluate",
     "frenet",
     "index",
