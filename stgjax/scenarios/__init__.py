@@ -31,7 +31,7 @@ import numpy as np
 
 from stgjax.scenarios import networks, simulate
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 CHUNK = 25  # scenarios per SUMO run
 DENSITIES = {  # actors around the ego over the horizon, and the flow that yields them
     "low": (1, 5, 1200.0),
@@ -161,7 +161,10 @@ def _to_frenet_arrays(raw: list[dict], net_file: str, max_actors: int) -> dict[s
         out["lane_centers"].append(np.pad(centres, (0, 6 - len(centres)), constant_values=np.nan))
         out["lane_width"].append(width)
         out["sl2015"].append(ego_sd)
-        out["path_xy"].append(xy)
+        # fixed shape for the npz: pad the vertices with NaN rows
+        out["path_xy"].append(
+            np.pad(xy, ((0, max_points - len(xy)), (0, 0)), constant_values=np.nan)
+        )
         out["v_max"].append(net.getEdge(edge_id).getSpeed())
     return {k: np.asarray(v) for k, v in out.items()}
 
@@ -177,38 +180,46 @@ def _resample(xy: np.ndarray, max_points: int) -> np.ndarray:
 
 
 def _assemble(arrays: dict[str, np.ndarray], metas: list[dict], task: int = 0):
-    """Stacked Frenet arrays -> a batched, validated ``Scenario``."""
+    """Stacked Frenet arrays -> a batched, validated ``Scenario`` (validated once)."""
+    import jax
     import jax.numpy as jnp
 
     from stgjax import frenet, types
 
-    scenarios = []
-    for i in range(arrays["ego"].shape[0]):
-        centres = arrays["lane_centers"][i]
-        centres = centres[np.isfinite(centres)]
-        limits = types.Limits.create(v_max=float(arrays["v_max"][i]))
-        valid = arrays["actor_valid"][i]
-        used = np.flatnonzero(valid.any(axis=0))
-        sc = types.make_scenario(
-            arrays["ego"][i],
-            arrays["actors"][i][:, used],
-            arrays["actor_speed"][i][:, used],
-            arrays["actor_size"][i][used],
-            actor_valid=valid[:, used],
-            ego_accel=arrays["ego_accel"][i],
-            ego_size=arrays["ego_size"][i],
-            lane_centers=centres,
-            lane_width=float(arrays["lane_width"][i]),
-            limits=limits,
-            task=task,
-            reference_path=frenet.ReferencePath.from_polyline(arrays["path_xy"][i], 64),
-            sl2015=arrays["sl2015"][i],
-            max_actors=arrays["actors"].shape[2],
-            meta=metas[i],
-        )
-        scenarios.append(sc)
-    batch = types.stack(scenarios)
-    return batch.replace(task=jnp.asarray(batch.task))
+    n = arrays["ego"].shape[0]
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    centres = arrays["lane_centers"]
+    lane_valid = np.isfinite(centres)
+    half = arrays["lane_width"] / 2
+    ego_half_width = arrays["ego_size"][:, 1] / 2
+    paths = [
+        frenet.ReferencePath.from_polyline(xy[np.isfinite(xy[:, 0])], xy.shape[0])
+        for xy in arrays["path_xy"]
+    ]
+    base = types.Limits.create()
+    limits = jax.tree.map(lambda x: jnp.full((n,), x, jnp.float32), base)
+    limits = limits.replace(v_max=f32(arrays["v_max"]), v_rec=f32(arrays["v_max"]))
+    batch = types.Scenario(
+        ego=f32(arrays["ego"]),
+        ego_accel=f32(arrays["ego_accel"]),
+        ego_size=f32(arrays["ego_size"]),
+        actors=f32(arrays["actors"]),
+        actor_speed=f32(arrays["actor_speed"]),
+        actor_valid=jnp.asarray(arrays["actor_valid"], bool),
+        actor_size=f32(arrays["actor_size"]),
+        d_lower=f32(np.nanmin(centres, axis=1) - half + ego_half_width),
+        d_upper=f32(np.nanmax(centres, axis=1) + half - ego_half_width),
+        lane_width=f32(arrays["lane_width"]),
+        lane_centers=f32(np.where(lane_valid, centres, 0.0)),
+        lane_valid=jnp.asarray(lane_valid),
+        limits=limits,
+        task=jnp.full((n,), task, jnp.int32),
+        reference_path=jax.tree.map(lambda *x: jnp.stack(x), *paths),
+        sl2015=f32(arrays["sl2015"]),
+        sl2015_valid=jnp.ones((n,), bool),
+        meta=(("items", tuple(tuple(sorted(m.items())) for m in metas)),),
+    )
+    return batch.validate()
 
 
 # --------------------------------------------------------------------------- traffic
