@@ -414,6 +414,8 @@ def inspect(cache_path: str | Path | None = None) -> dict[str, Any]:
         for path in sorted((root / "traffic").glob(f"{density}-*.npz")):
             try:
                 with np.load(path, allow_pickle=False) as z:
+                    if int(z["version"]) != CACHE_VERSION:
+                        continue  # stale: regenerated on next use
                     valid, ego = z["actor_valid"], z["ego"]
             except Exception:
                 continue
