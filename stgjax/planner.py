@@ -235,7 +235,6 @@ def _plan_one(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> Plan:
     return plan
 
 
-_plan_jit = jax.jit(_plan_one, static_argnames="cfg")
 _optimise_jit = jax.jit(_optimise, static_argnames="cfg")
 _init_jit = jax.jit(_init, static_argnames="cfg")
 
