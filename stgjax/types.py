@@ -636,8 +636,3 @@ def index(batch: Scenario, i: int) -> Scenario:
     one = jax.tree.map(lambda x: x[i], batch.replace(meta=()))
     items = dict(batch.meta).get("items")
     return one.replace(meta=items[i] if items is not None else ())
-
-
-def batch_size(batch: Scenario) -> int:
-    """Number of scenarios in a batch (the leading axis)."""
-    return batch.ego.shape[0]
