@@ -361,6 +361,8 @@ class Drive:
       positions: (T+1, 2) executed (s, d) [m]; velocities: (T+1, 2) [m/s].
       attention: (T, A) ego<-actor attention of the plan each step came from.
       feasible: (R,) bool, each replan's plan was feasible.
+      cold: (R,) bool, the plan came from scratch (the first one, and every
+        warm replan that was not feasible).
       replan_ms: (R,) wall time of each (re)plan [ms].
     """
 
@@ -368,6 +370,7 @@ class Drive:
     velocities: jax.Array
     attention: jax.Array
     feasible: jax.Array
+    cold: jax.Array
     replan_ms: jax.Array
 
 
@@ -398,7 +401,9 @@ def drive(
 
     Plans from scratch once, then every ``execute`` steps warm-starts from the
     previous weights (``replan`` with ``replan_iters`` steps) on the next
-    window, and executes the first ``execute`` steps of each plan. The actors
+    window, and executes the first ``execute`` steps of each plan. A warm
+    replan that is not feasible is replaced by a plan from scratch (``plan``
+    with all of ``cfg``'s iterations and restarts, a fresh key). The actors
     replay their recording (they do not react to the ego).
 
     Args:
@@ -415,18 +420,20 @@ def drive(
     if not 1 <= execute <= n:
         raise ValueError(f"execute={execute} must be in 1..{n}")
     few = cfg.replace(iters=replan_iters)
+    key = _default_key(key)
     state, accel = task.ego, task.ego_accel
-    positions, velocities, attention, feasible, times = [task.ego[None, :2]], [], [], [], []
-    velocities.append(task.ego[None, 2:])
+    positions, velocities = [task.ego[None, :2]], [task.ego[None, 2:]]
+    attention, feasible, cold, times = [], [], [], []
     params = opt_state = None
     k = 0
     while k + n <= total:
         scene = window(task, k, state, accel, n)
         t0 = time.perf_counter()
-        if params is None:
-            p = plan(scene, cfg, key)
-        else:
-            p = replan(scene, few, params, opt_state)
+        p = None if params is None else replan(scene, few, params, opt_state)
+        cold.append(p is None or not bool(p.feasible))
+        if cold[-1]:  # the first plan, or the warm start got stuck
+            key, sub = jax.random.split(key)
+            p = plan(scene, cfg, sub)
         jax.block_until_ready(p.positions)
         times.append(1e3 * (time.perf_counter() - t0))
         params, opt_state = p.params, p.opt_state
@@ -442,5 +449,6 @@ def drive(
         velocities=jnp.concatenate(velocities),
         attention=jnp.concatenate(attention),
         feasible=jnp.stack(feasible),
+        cold=jnp.asarray(cold),
         replan_ms=jnp.asarray(times),
     )

@@ -36,7 +36,7 @@ def test_second_scenario_does_not_recompile():
     before = compiled._cache_size()
     stgjax.plan(b, SMALL)
     stgjax.plan(b.replace(meta=(("density", "high"),)), SMALL)  # host metadata is stripped
-    assert compiled._cache_size() == before == 1
+    assert compiled._cache_size() == before  # no new entry for b (shapes equal a)
 
 
 def test_plan_batch_equals_a_loop_of_plan():

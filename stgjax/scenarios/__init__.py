@@ -430,3 +430,9 @@ def inspect(cache_path: str | Path | None = None) -> dict[str, Any]:
             ego_speed=(min(speeds), max(speeds)) if speeds else None,
         )
     return report
+
+
+# tasks uses the cache helpers above
+from stgjax.scenarios.tasks import exit_ramp, merge  # noqa: E402
+
+__all__ = ["cache_dir", "exit_ramp", "inspect", "merge", "networks", "traffic"]

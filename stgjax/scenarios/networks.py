@@ -82,12 +82,14 @@ def highway(cache_dir: Path, lanes: int = 3, length: float = HIGHWAY_LENGTH) -> 
 
 def on_ramp(cache_dir: Path) -> Path:
     """A 2-lane highway with an on-ramp whose acceleration lane ends ~100 m after
-    the merge point (edge ``acc``: 3 lanes, lane 0 the acceleration lane)."""
+    the merge point (edge ``acc``: 3 lanes, lane 0 the acceleration lane; the
+    junction where the ramp meets the highway is ~65 m long, so ``acc`` starts
+    at x ~ 338 m and ends at x ~ 436 m)."""
     nodes = """<nodes>
   <node id="W" x="0" y="0" type="priority"/>
   <node id="R" x="100" y="-30" type="priority"/>
   <node id="M" x="400" y="0" type="priority"/>
-  <node id="E" x="500" y="0" type="priority"/>
+  <node id="E" x="440" y="0" type="priority"/>
   <node id="F" x="1200" y="0" type="priority"/>
 </nodes>"""
     edges = f"""<edges>
@@ -108,7 +110,8 @@ def on_ramp(cache_dir: Path) -> Path:
 
 def off_ramp(cache_dir: Path) -> Path:
     """A 2-lane highway with an exit lane: edge ``dec`` (3 lanes, lane 0 the exit
-    lane) splits into the highway ``main2`` and the exit ``exit``."""
+    lane, reached by a lane change from lane 1) splits into the highway
+    ``main2`` and the exit ``exit`` (50 km/h)."""
     nodes = """<nodes>
   <node id="W" x="0" y="0" type="priority"/>
   <node id="D" x="400" y="0" type="priority"/>
@@ -125,7 +128,6 @@ def off_ramp(cache_dir: Path) -> Path:
     connections = """<connections>
   <connection from="main" to="dec" fromLane="0" toLane="1"/>
   <connection from="main" to="dec" fromLane="1" toLane="2"/>
-  <connection from="main" to="dec" fromLane="0" toLane="0"/>
   <connection from="dec" to="main2" fromLane="1" toLane="0"/>
   <connection from="dec" to="main2" fromLane="2" toLane="1"/>
   <connection from="dec" to="exit" fromLane="0" toLane="0"/>

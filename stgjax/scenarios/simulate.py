@@ -125,11 +125,14 @@ def _run(job: Job) -> list[dict]:
     return _extract(tracks, job)
 
 
-def _record(traci, n_steps: int) -> dict:
+def _record(traci, n_steps: int, first_done: bool = False) -> dict:
+    """Every vehicle each step for ``n_steps`` steps (``+ 1`` rows when
+    ``first_done``: the current state is recorded first)."""
     v = traci.vehicle
     per_id: dict[str, dict] = {}
-    for step in range(n_steps):
-        traci.simulationStep()
+    for step in range(n_steps + first_done):
+        if step or not first_done:
+            traci.simulationStep()
         for vid in v.getIDList():
             rec = per_id.get(vid)
             if rec is None:
@@ -262,15 +265,139 @@ def present_or_near(tracks: dict, ids: list[str], k0: int) -> list[str]:
     ]
 
 
+# --------------------------------------------------------------------------- tasks
+
+
+@dataclasses.dataclass(frozen=True)
+class Vehicle:
+    """One vehicle of a scripted task, inserted at t = 0 exactly where given.
+
+    Attributes:
+      id: SUMO id; route: edge ids.
+      lane: index of the start lane on ``route[0]``; pos: front bumper along
+        it [m]; speed: at t = 0 [m/s]; max_speed: the speed it keeps [m/s]
+        (set after insertion, so it may differ from ``speed``).
+      length, width: [m].
+    """
+
+    id: str
+    route: tuple[str, ...]
+    lane: int
+    pos: float
+    speed: float
+    max_speed: float
+    length: float = 4.5
+    width: float = 1.8
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskJob:
+    """A scripted task: ``actors`` recorded without the ego (they replay it and
+    do not react to the planner), then again with ``ego`` driven by SL2015 (its
+    own trajectory is the baseline). ``steps`` + 1 rows are recorded."""
+
+    net_file: str
+    actors: tuple[Vehicle, ...]
+    ego: Vehicle
+    steps: int
+    sumo: str = "sumo"
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TaskJob:
+        veh = lambda v: Vehicle(**dict(v, route=tuple(v["route"])))  # noqa: E731
+        return cls(
+            d["net_file"], tuple(veh(v) for v in d["actors"]), veh(d["ego"]), d["steps"], d["sumo"]
+        )
+
+
+def _task_routes(vehicles: list[Vehicle], ego_id: str | None) -> str:
+    rows = []
+    for v in vehicles:
+        lc = "" if v.id == ego_id else ' lcKeepRight="0" lcSpeedGain="0"'  # actors hold lanes
+        rows.append(
+            f'  <vType id="t_{v.id}" length="{v.length}" width="{v.width}" accel="2.6" '
+            f'decel="3.0" sigma="0" speedFactor="1" speedDev="0" '
+            f'maxSpeed="{max(v.speed, v.max_speed)}" '
+            f'laneChangeModel="SL2015" maxSpeedLat="1.0"{lc}/>\n'
+            f'  <route id="r_{v.id}" edges="{" ".join(v.route)}"/>\n'
+            f'  <vehicle id="{v.id}" type="t_{v.id}" route="r_{v.id}" depart="0" '
+            f'departLane="{v.lane}" departPos="{v.pos}" departSpeed="{v.speed}" '
+            'insertionChecks="none"/>'
+        )
+    return "<routes>\n" + "\n".join(rows) + "\n</routes>"
+
+
+def _task_pass(job: TaskJob, vehicles: list[Vehicle], ego_id: str | None) -> dict:
+    import libsumo
+
+    with tempfile.TemporaryDirectory() as tmp:
+        routes = Path(tmp) / "t.rou.xml"
+        routes.write_text(_task_routes(vehicles, ego_id))
+        libsumo.start(
+            [
+                job.sumo,
+                "-n",
+                job.net_file,
+                "-r",
+                str(routes),
+                "--step-length",
+                str(STEP),
+                "--lateral-resolution",
+                str(LATERAL_RESOLUTION),
+                "--no-step-log",
+                "true",
+                "--no-warnings",
+                "true",
+                "--collision.action",
+                "warn",
+                "--end",
+                str((job.steps + 2) * STEP),
+            ]  # fmt: skip
+        )
+        try:
+            libsumo.simulationStep()  # inserts everyone at their start
+            for v in vehicles:
+                if v.id not in libsumo.vehicle.getIDList():
+                    raise RuntimeError(f"vehicle {v.id!r} could not be inserted at t = 0")
+                libsumo.vehicle.setMaxSpeed(v.id, v.max_speed)
+            tracks = _record(libsumo, job.steps, first_done=True)
+        finally:
+            libsumo.close()
+    tracks.pop("__n_steps__")
+    for v in vehicles:
+        t = tracks.get(v.id)
+        if t is None or t["first"] != 0 or t["centre"].shape[0] != job.steps + 1:
+            raise RuntimeError(
+                f"vehicle {v.id!r} left the network before step {job.steps}: "
+                "shorten the task or start it further from the end of its route"
+            )
+    return tracks
+
+
+def run_task(job: TaskJob) -> dict:
+    """Records a scripted task; never raises (errors come back as text).
+
+    Returns:
+      ``{"actors": {id: track}, "ego": track, "error": None}``; a track holds
+      ``centre`` (steps+1, 2) Cartesian centres [m], ``speed`` (steps+1,)
+      [m/s], ``size`` (length, width), ``lanes`` (lane ids).
+    """
+    try:
+        actors = _task_pass(job, list(job.actors), None)
+        ego = _task_pass(job, [*job.actors, job.ego], job.ego.id)[job.ego.id]
+        return {"actors": {v.id: actors[v.id] for v in job.actors}, "ego": ego, "error": None}
+    except Exception as err:  # libsumo raises TraCIException / FatalTraCIError
+        return {"actors": {}, "ego": None, "error": f"{type(err).__name__}: {err}"}
+
+
 def main(argv: list[str]) -> int:
-    """``simulate.py JOB.json OUT.pkl``: run one job, write its result atomically."""
-    job = Job(
-        **{
-            k: tuple(v) if k == "route" else v
-            for k, v in json.loads(Path(argv[0]).read_text()).items()
-        }
-    )
-    result = run(job)
+    """``simulate.py JOB.json OUT.pkl``: run one job (a ``Job`` or a
+    ``TaskJob``), write its result atomically."""
+    spec = json.loads(Path(argv[0]).read_text())
+    if "actors" in spec:
+        result = run_task(TaskJob.from_dict(spec))
+    else:
+        result = run(Job(**{k: tuple(v) if k == "route" else v for k, v in spec.items()}))
     out = Path(argv[1])
     fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".part")
     with os.fdopen(fd, "wb") as f:
