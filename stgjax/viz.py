@@ -139,3 +139,79 @@ def draw_scenario(
     ax.set_title(title)
     ax.legend(loc="upper left", fontsize=8)
     return fig
+
+
+def draw_drive(
+    task: Scenario,
+    positions: np.ndarray,
+    attention: np.ndarray,
+    lanes: Sequence[np.ndarray] = (),
+    names: Sequence[str] = (),
+    title: str = "",
+    every: int = 20,
+):
+    """A closed-loop run (``stgjax.drive``) of a task: the top view, the speed
+    profiles and the ego<-actor attention over time (paper Figs. 8, 9 and 7).
+
+    Args:
+      task: the task's scenario (T+1 recorded steps).
+      positions: (K+1, 2) executed Frenet positions, K <= T.
+      attention: (K, A) attention of the plan each step came from.
+      lanes: Cartesian centre lines (P, 2) of the net's lanes, drawn thin.
+      names: the actors' names in slot order.
+    """
+    path = task.reference_path
+    k1 = positions.shape[0]
+    t = np.arange(k1) * 0.1
+    actors = np.asarray(task.actors)[:k1]
+    used = np.flatnonzero(np.asarray(task.actor_valid)[:k1].any(axis=0))
+    names = list(names) or [f"actor {a}" for a in used]
+    colors = ["tab:green", "tab:red", "tab:purple", "tab:brown"]
+    fig = plt.figure(figsize=(13, 7))
+    top = fig.add_subplot(2, 1, 1)
+    for lane in lanes:
+        top.plot(lane[:, 0], lane[:, 1], color="0.7", lw=0.8)
+    valid_path = np.asarray(path.valid)
+    xy_path = np.asarray(path.xy)[valid_path]
+    top.plot(xy_path[:, 0], xy_path[:, 1], "k--", lw=0.8, label="reference path")
+    ego_xy = np.asarray(frenet.to_cartesian(positions, path))
+    top.plot(ego_xy[:, 0], ego_xy[:, 1], color=COLORS["STG"], lw=1.5, label="ego (STG)")
+    for k in range(0, k1, every):
+        h = float(frenet.heading(positions[k, 0], path))
+        top.add_patch(
+            Polygon(_rectangle(ego_xy[k], h, np.asarray(task.ego_size)), closed=True,
+                    fc="none", ec=COLORS["STG"], lw=1.0)
+        )  # fmt: skip
+        for i, a in enumerate(used):
+            xy = np.asarray(frenet.to_cartesian(actors[k, a], path))
+            h = float(frenet.heading(actors[k, a, 0], path))
+            top.add_patch(
+                Polygon(_rectangle(xy, h, np.asarray(task.actor_size)[a]), closed=True,
+                        fc="none", ec=colors[i % len(colors)], lw=1.0)
+            )  # fmt: skip
+    lo, hi = ego_xy.min(axis=0), ego_xy.max(axis=0)
+    top.set_xlim(lo[0] - 30, hi[0] + 30)
+    top.set_ylim(lo[1] - 12, hi[1] + 12)
+    top.set_aspect(LATERAL_STRETCH)
+    top.set_xlabel("x [m]")
+    top.set_ylabel(f"y [m] (x{LATERAL_STRETCH:g})")
+    top.set_title(title + f" (rectangles every {every * 0.1:g} s)")
+    top.legend(loc="upper left", fontsize=8)
+    speed = fig.add_subplot(2, 2, 3)
+    ego_v = np.concatenate([[float(task.ego[2])], np.diff(positions[:, 0]) / 0.1])
+    speed.plot(t, ego_v * 3.6, color=COLORS["STG"], label="ego (STG)")
+    for i, a in enumerate(used):
+        v = np.asarray(task.actor_speed)[:k1, a] * 3.6
+        speed.plot(t, v, color=colors[i % len(colors)], label=names[i])
+    speed.axhline(float(task.limits.v_rec) * 3.6, color="k", ls=":", lw=0.8, label="v_rec")
+    speed.set_xlabel("t [s]")
+    speed.set_ylabel("speed [km/h]")
+    speed.legend(fontsize=8)
+    att = fig.add_subplot(2, 2, 4)
+    for i, a in enumerate(used):
+        att.plot(t[1:], attention[:, a], color=colors[i % len(colors)], label=names[i])
+    att.set_xlabel("t [s]")
+    att.set_ylabel("ego←actor attention")
+    att.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
