@@ -49,16 +49,13 @@ def measure(cfg, batch, devices) -> dict:
     n = batch.ego.shape[0]
     n_dev = min(len(devices), n)
     pad = (-n) % n_dev
-    if pad:
-        batch = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], pad, 0)]), batch)
-    fn = planner._batched(cfg, tuple(devices[:n_dev]), "map")
-    key = jax.random.key(0)
+    fn, args, _ = planner._prepare(batch, cfg, jax.random.key(0), len(devices), "map")
     t0 = time.perf_counter()
-    compiled = fn.lower(batch, key).compile()
+    compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(batch, key))  # warm
+    jax.block_until_ready(compiled(*args))  # warm
     t0 = time.perf_counter()
-    jax.block_until_ready(compiled(batch, key))
+    jax.block_until_ready(compiled(*args))
     wall = time.perf_counter() - t0
     return dict(
         n=n, devices=n_dev, compile_s=compile_s, wall_s=wall, plans_per_s=n / wall,

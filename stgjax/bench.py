@@ -1,7 +1,9 @@
 """``python -m stgjax.bench``: the paper's Table II on real SUMO scenarios, with timings.
 
 STG plans the whole batch in one jit-compiled call (sharded over the local
-devices; on a CPU the bench asks for two host devices unless the user chose),
+devices; on a CPU the bench asks for two host devices unless the user chose;
+with ``--coordinator/--num-processes/--process-id`` over the devices of every
+``jax.distributed`` process, process 0 writing the report),
 MFP in one vmapped call, and the ego's recorded SL2015 trajectory is scored
 with the same metrics. Success = a feasible plan (``metrics.evaluate``); the
 medians, means and interquartile ranges are over each planner's successful
@@ -44,6 +46,20 @@ PAPER = {  # Table II: median discomfort [m/s^3], risk, distance [m]; success ra
 }
 PLANNERS = ("STG", "MFP", "SL2015")
 METRICS = ("discomfort", "risk", "distance")
+
+
+def _init_distributed(args: argparse.Namespace) -> None:
+    """Joins a ``jax.distributed`` run (one process per host) when asked."""
+    if args.num_processes is None:
+        return
+    # cross-process collectives on CPU devices (the gather of the plans) need gloo;
+    # the setting does not touch accelerators
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(
+        coordinator_address=args.coordinator,
+        num_processes=args.num_processes,
+        process_id=args.process_id,
+    )
 
 
 def _set_devices(n: int | None) -> None:
@@ -133,7 +149,11 @@ def run(args: argparse.Namespace) -> dict:
     if args.iters:
         cfg = cfg.replace(iters=args.iters)
     devices = jax.local_devices()[: args.devices] if args.devices else jax.local_devices()
-    print(f"devices: {len(devices)} x {devices[0].device_kind} ({jax.default_backend()})")
+    distributed = jax.process_count() > 1
+    print(
+        f"devices: {len(devices)} x {devices[0].device_kind} ({jax.default_backend()})"
+        + (f", process {jax.process_index()} of {jax.process_count()}" if distributed else "")
+    )
 
     phases: dict[str, float] = {}
     tick = time.perf_counter()
@@ -155,22 +175,18 @@ def run(args: argparse.Namespace) -> dict:
     phase("scenarios")
     key = jax.random.key(args.seed)
 
-    # STG: one jit-compiled call over the whole batch, compile timed apart (AOT)
-    n_dev = min(len(devices), n)
-    pad = (-n) % n_dev
-    padded = (
-        jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], pad, 0)]), all_sc)
-        if pad
-        else all_sc
+    # STG: one jit-compiled call over the whole batch, compile timed apart (AOT);
+    # under jax.distributed the batch is split over every process's devices
+    fn, fn_args, finish = planner._prepare(
+        all_sc, cfg, key, None if distributed else len(devices), "map"
     )
-    fn = planner._batched(cfg, tuple(devices[:n_dev]), "map")
+    n_dev = len(fn_args[0].ego.sharding.device_set) if distributed else min(len(devices), n)
     t0 = time.perf_counter()
-    compiled = fn.lower(padded, key).compile()
+    compiled = fn.lower(*fn_args).compile()
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    plans = jax.block_until_ready(compiled(padded, key))
+    plans = jax.block_until_ready(finish(compiled(*fn_args)))
     stg_wall = time.perf_counter() - t0
-    plans = jax.tree.map(lambda x: x[:n], plans)
     phase("stg_batch")
 
     one = stgjax.index(all_sc, 0)
@@ -217,7 +233,7 @@ def run(args: argparse.Namespace) -> dict:
             failures.append(dict(density=density, index=int(i), cause=cause))
         start += k
 
-    if not args.no_figures:
+    if not args.no_figures and jax.process_index() == 0:
         values = {
             d: {
                 p: {
@@ -269,7 +285,8 @@ def run(args: argparse.Namespace) -> dict:
             "platform": platform.platform(),
             "processor": _cpu_name(),
             "cpu_count": os.cpu_count(),
-            "devices": len(devices[:n_dev]),
+            "devices": n_dev,
+            "processes": jax.process_count(),
             "device_kind": devices[0].device_kind,
             "backend": jax.default_backend(),
             "jax": jax.__version__,
@@ -376,6 +393,12 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--out", default="results", help="report and figures folder")
     parser.add_argument("--cache", default=None, help="scenario cache folder")
     parser.add_argument("--no-figures", action="store_true")
+    dist = parser.add_argument_group(
+        "jax.distributed", "one process per host; every process runs the same command"
+    )
+    dist.add_argument("--coordinator", default=None, help="HOST:PORT of process 0")
+    dist.add_argument("--num-processes", type=int, default=None)
+    dist.add_argument("--process-id", type=int, default=None)
     args = parser.parse_args(argv)
     args.densities = [d.strip() for d in args.densities.split(",") if d.strip()]
     if args.quick:
@@ -391,15 +414,26 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--n-per-density must be positive")
     if args.iters is not None and args.iters <= 0:
         parser.error("--iters must be positive")
+    given = [a is not None for a in (args.coordinator, args.num_processes, args.process_id)]
+    if any(given) and not all(given):
+        parser.error("--coordinator, --num-processes and --process-id go together")
+    if all(given):
+        if not 0 <= args.process_id < args.num_processes:
+            parser.error(f"--process-id must be in 0..{args.num_processes - 1}")
+        if args.devices is not None:
+            parser.error("--devices is for one process; jax.distributed uses every device")
     return args
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     _set_devices(args.devices)
+    _init_distributed(args)
     t0 = time.perf_counter()
     report = run(args)
     report["timing"]["total_s"] = time.perf_counter() - t0
+    if jax.process_index() != 0:  # process 0 reports for all
+        return 0
     print(table(report["results"]))
     print(markdown(report).split("## Timing", 1)[1])
     out = Path(args.out)

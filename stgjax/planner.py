@@ -22,7 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.sharding import Mesh, PartitionSpec
+from jax.experimental import multihost_utils
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from stgjax import behavior, graph, metrics, potentials
 from stgjax.model import STGNet
@@ -243,6 +244,14 @@ def _default_key(key: jax.Array | None) -> jax.Array:
     return jax.random.key(0) if key is None else key
 
 
+def _key_data(key: jax.Array | None) -> jax.Array:
+    """uint32 data of a typed or legacy key (what ``_batched`` takes: plain
+    arrays can be placed on every device of every process)."""
+    key = _default_key(key)
+    typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+    return jax.random.key_data(key) if typed else key
+
+
 def init(
     scenario: Scenario, cfg: PlannerConfig | None = None, key: jax.Array | None = None
 ) -> tuple[Any, Any]:
@@ -278,7 +287,7 @@ def plan(
     # the bit: Adam's normalised steps amplify float differences of two
     # differently compiled programs into different plans
     one = jax.tree.map(lambda x: x[None], scenario.replace(meta=()))
-    out = _batched(cfg, (jax.local_devices()[0],), "map")(one, _default_key(key))
+    out = _batched(cfg, (jax.local_devices()[0],), "map")(one, _key_data(key))
     return jax.tree.map(lambda x: x[0], out)
 
 
@@ -295,7 +304,10 @@ def replan(scenario: Scenario, cfg: PlannerConfig, params: Any, opt_state: Any) 
 
 @functools.lru_cache(maxsize=32)
 def _batched(cfg: PlannerConfig, devices: tuple, mode: str):
-    def per_shard(batch, key):
+    """The jitted batch planner on ``devices`` (a 1-D mesh): (batch, key data) -> Plan."""
+
+    def per_shard(batch, key_data):
+        key = jax.random.wrap_key_data(key_data)
         if mode == "vmap":
             return jax.vmap(_plan_one, in_axes=(0, None, None))(batch, cfg, key)
         return jax.lax.map(lambda sc: _plan_one(sc, cfg, key), batch)
@@ -331,6 +343,11 @@ def plan_batch(
     each device runs its share with ``lax.map`` (``mode="map"``, fastest on
     CPU) or ``jax.vmap`` (``mode="vmap"``, better on accelerators).
 
+    Under ``jax.distributed`` (after ``jax.distributed.initialize``; on CPU
+    with ``jax_cpu_collectives_implementation="gloo"``) every process calls
+    it with the same batch, the batch is split over the devices of all
+    processes, and every process gets the whole result.
+
     Returns:
       ``Plan`` with a leading axis n on every leaf.
     """
@@ -339,18 +356,62 @@ def plan_batch(
     if mode not in ("map", "vmap"):
         raise ValueError(f"mode={mode!r}: use 'map' or 'vmap'")
     _check_scenario(scenarios, cfg, batched=True)
+    fn, args, finish = _prepare(scenarios, cfg, key, devices, mode)
+    return finish(fn(*args))
+
+
+def _prepare(
+    scenarios: Scenario, cfg: PlannerConfig, key: jax.Array | None, devices: int | None, mode: str
+) -> tuple[Any, tuple, Any]:
+    """``plan_batch`` in parts: ``(fn, args, finish)`` with ``finish(fn(*args))``
+    the Plan, so that callers can time ``fn.lower(*args).compile()`` apart.
+
+    One process: the batch padded to a multiple of the devices used. Under
+    ``jax.distributed``: every process's devices; each process places its
+    own devices' shards of the (same) full batch, and ``finish`` gathers the
+    whole result onto every process.
+    """
     n = scenarios.ego.shape[0]
-    local = jax.local_devices()
-    n_dev = len(local) if devices is None else devices
-    if not 1 <= n_dev <= len(local):
-        raise ValueError(f"devices={devices}: this host has {len(local)} local devices")
-    n_dev = min(n_dev, n)
     batch = scenarios.replace(meta=())
+    data = _key_data(key)
+    if jax.process_count() == 1:
+        local = jax.local_devices()
+        n_dev = len(local) if devices is None else devices
+        if not 1 <= n_dev <= len(local):
+            raise ValueError(f"devices={devices}: this host has {len(local)} local devices")
+        n_dev = min(n_dev, n)
+        fn = _batched(cfg, tuple(local[:n_dev]), mode)
+        return fn, (_pad(batch, n, n_dev), data), lambda out: jax.tree.map(lambda x: x[:n], out)
+    if devices is not None:
+        raise ValueError(
+            f"devices={devices} selects local devices of one process; under "
+            "jax.distributed every device of every process is used: leave it None"
+        )
+    every = tuple(jax.devices())  # every process's, in the same order everywhere
+    mesh = Mesh(np.asarray(every), ("batch",))
+    host = jax.tree.map(np.asarray, _pad(batch, n, len(every)))
+
+    def place(x: np.ndarray, spec: PartitionSpec) -> jax.Array:
+        return jax.make_array_from_callback(x.shape, NamedSharding(mesh, spec), lambda i: x[i])
+
+    args = (
+        jax.tree.map(lambda x: place(x, PartitionSpec("batch")), host),
+        place(np.asarray(data), PartitionSpec()),
+    )
+
+    def finish(out: Plan) -> Plan:
+        out = multihost_utils.process_allgather(out, tiled=True)
+        return jax.tree.map(lambda x: jnp.asarray(x[:n]), out)
+
+    return _batched(cfg, every, mode), args, finish
+
+
+def _pad(batch: Scenario, n: int, n_dev: int) -> Scenario:
+    """Repeats the last scenario so that ``n_dev`` divides the batch."""
     pad = (-n) % n_dev
-    if pad:
-        batch = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), batch)
-    out = _batched(cfg, tuple(local[:n_dev]), mode)(batch, _default_key(key))
-    return jax.tree.map(lambda x: x[:n], out) if pad else out
+    if not pad:
+        return batch
+    return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), batch)
 
 
 @flax.struct.dataclass
