@@ -127,7 +127,17 @@ def optimiser(cfg: PlannerConfig) -> optax.GradientTransformation:
     )
 
 
-def _init(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> tuple[Any, Any]:
+def _neutral(params: Any, on: jax.Array | bool) -> Any:
+    """Zeroes the output layer (eq. 14) where ``on``: the softmax weights are
+    then uniform, so every step takes the middle of its virtual-node windows
+    (keep the lane's lateral speed, the middle of the reachable speeds)."""
+    head = jax.tree.map(lambda x: jnp.where(on, jnp.zeros_like(x), x), params["params"]["mlp1"])
+    return {**params, "params": {**params["params"], "mlp1": head}}
+
+
+def _init(
+    scenario: Scenario, cfg: PlannerConfig, key: jax.Array, neutral: jax.Array | bool = False
+) -> tuple[Any, Any]:
     shifted, _ = _shift(scenario)
     state = shifted.ego
     c = behavior.constraints_at(
@@ -135,7 +145,7 @@ def _init(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> tuple[Any, 
     )
     v_s, v_d = graph.virtual_nodes(state, c, shifted, cfg)
     g = graph.build_graph(state, shifted.actors[1], shifted.actor_valid[1], v_s, v_d, cfg.dt)
-    params = STGNet(cfg.model).init(key, g, v_s, v_d)
+    params = _neutral(STGNet(cfg.model).init(key, g, v_s, v_d), neutral)
     return params, optimiser(cfg).init(params)
 
 
@@ -207,14 +217,16 @@ def _optimise(params: Any, opt_state: Any, scenario: Scenario, cfg: PlannerConfi
 def _plan_one(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> Plan:
     """Optimises from the weights of ``fold_in(key, 0)``; while no iterate is
     feasible, restarts from ``fold_in(key, r)``, r = 1..restarts, keeping the
-    best plan (feasible first, then the lower loss).
+    best plan (feasible first, then the lower loss). Restart 1 starts from the
+    neutral plan (``_neutral``: the middle of every window, lane- and
+    speed-keeping), the others from random weights.
 
     One loop holds the single copy of the optimisation (compile time); under
     ``lax.map`` a restart costs only the scenarios that need it.
     """
 
     def attempt(r):
-        params, opt_state = _init(scenario, cfg, jax.random.fold_in(key, r))
+        params, opt_state = _init(scenario, cfg, jax.random.fold_in(key, r), neutral=r == 1)
         return _optimise(params, opt_state, scenario, cfg).replace(attempts=r + 1)
 
     def needed(carry):

@@ -8,7 +8,7 @@ import pytest
 from conftest import SMALL, constant_speed_actors, traffic_scenario
 
 import stgjax
-from stgjax import metrics, planner
+from stgjax import behavior, graph, metrics, planner
 
 
 def assert_plans_close(a, b, atol=1e-4, loss_rtol=1e-4):
@@ -155,3 +155,21 @@ def test_drive_replans_along_a_longer_recording():
     assert not np.any(np.asarray(metrics.collisions(d.positions, executed)))
     speeds = np.diff(np.asarray(d.positions[:, 0])) / 0.1
     assert np.all(speeds <= float(task.limits.v_max) + 1e-2)
+
+
+def test_neutral_start_takes_the_middle_of_every_window():
+    # the restart from a zeroed output layer (eq. 14): uniform softmax weights, so
+    # each step is the mean of its virtual nodes; on an empty road from the middle
+    # lane the lateral window is symmetric and the ego keeps its lane
+    sc = stgjax.make_scenario([0.0, 0.0, 18.0, 0.0])
+    params, _ = planner._init(sc, SMALL, jax.random.key(1), neutral=True)
+    out = planner.rollout(params, sc, SMALL)
+    np.testing.assert_allclose(np.asarray(out.positions[:, 1]), 0.0, atol=1e-6)
+    state = jnp.concatenate([sc.ego, sc.ego_accel])
+    c = behavior.constraints_at(sc.ego[:2], sc.actors[0], sc.actor_speed[0], sc.actor_valid[0], sc)
+    v_s, v_d = graph.virtual_nodes(state, c, sc, SMALL)
+    np.testing.assert_allclose(
+        np.asarray(out.positions[1]), [float(v_s.mean()), float(v_d.mean())], atol=1e-5
+    )
+    random, _ = planner._init(sc, SMALL, jax.random.key(1))
+    assert not np.allclose(planner.rollout(random, sc, SMALL).positions, out.positions)
