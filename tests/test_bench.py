@@ -161,3 +161,20 @@ def test_two_jax_distributed_processes_give_the_same_plans(tmp_path):
         np.testing.assert_allclose(got["positions"], ref.positions, rtol=1e-5, atol=1e-5)
         np.testing.assert_array_equal(got["feasible"], ref.feasible)
         np.testing.assert_allclose(got["loss"], ref.loss, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--coordinator", "h:1"], "go together"),
+        (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"], "process-id"),
+        (
+            ["--coordinator", "h:1", "--num-processes", "2", "--process-id", "0", "--devices", "1"],
+            "--devices",
+        ),
+    ],
+)
+def test_distributed_flags_are_checked(argv, match, capsys):
+    with pytest.raises(SystemExit):
+        bench.parse(argv)
+    assert match in capsys.readouterr().err
