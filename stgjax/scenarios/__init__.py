@@ -1,4 +1,5 @@
-"""Real SUMO scenarios: driving through traffic (paper §IV-A) on any SUMO network.
+"""Real SUMO scenarios: driving through traffic (paper §IV-A) on any SUMO network,
+and the merging and exit tasks (``merge()``, ``exit_ramp()``; see ``tasks``).
 
 ``traffic(density, n, seed)`` simulates traffic with the SL2015 sublane model
 through ``libsumo`` (one simulation per process, a pool of processes), draws
