@@ -130,6 +130,7 @@ def test_recordings_are_reproducible_and_cached(cache, merge):
     for a, b in zip(jax.tree.leaves(merge), jax.tree.leaves(again), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert len(list((cache / "tasks").glob("merge-*.npz"))) == 1
+    assert stgjax.scenarios.inspect(cache)["tasks"]["merge"] == 1
     with pytest.raises(ValueError, match="duration"):
         stgjax.scenarios.merge(duration=4.0, cache_path=cache)
 

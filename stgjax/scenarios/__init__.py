@@ -407,9 +407,13 @@ def _wait_any(pending: dict) -> tuple[int, tuple]:
 
 
 def inspect(cache_path: str | Path | None = None) -> dict[str, Any]:
-    """Per density in the cache: scenarios, actor-count histogram, ego speed range."""
+    """Per density in the cache: scenarios, actor-count histogram, ego speed
+    range; under ``"tasks"`` the number of cached recordings of each task."""
     root = cache_dir(cache_path)
     report: dict[str, Any] = {"cache": str(root)}
+    report["tasks"] = {
+        name: len(list((root / "tasks").glob(f"{name}-*.npz"))) for name in ("merge", "exit")
+    }
     for density in DENSITIES:
         counts, speeds, n = [], [], 0
         for path in sorted((root / "traffic").glob(f"{density}-*.npz")):

@@ -1,4 +1,5 @@
-"""``python -m stgjax.scenarios generate|inspect``: fill or describe the scenario cache."""
+"""``python -m stgjax.scenarios generate|inspect``: fill or describe the scenario cache
+(driving-through-traffic scenarios, and with ``generate --tasks`` the merge and exit tasks)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--net-file", default=None, help="a SUMO .net.xml (default: highway)")
     gen.add_argument("--cache", default=None, help="cache folder")
     gen.add_argument("--workers", type=int, default=None)
+    gen.add_argument("--tasks", action="store_true", help="also record the merge and exit tasks")
     ins = sub.add_parser("inspect", help="describe the cached scenarios")
     ins.add_argument("--cache", default=None, help="cache folder")
     args = parser.parse_args(argv)
@@ -32,9 +34,15 @@ def main(argv: list[str] | None = None) -> int:
             except ValueError as err:
                 parser.error(str(err))
             print(f"{name}: {batch.ego.shape[0]} scenarios in {scenarios.cache_dir(args.cache)}")
+        if args.tasks:
+            for task in (scenarios.merge, scenarios.exit_ramp):
+                sc = task(cache_path=args.cache)
+                print(f"{dict(sc.meta)['task']}: {sc.actors.shape[0] - 1} steps recorded")
         return 0
     report = scenarios.inspect(args.cache)
     print(f"cache: {report.pop('cache')}")
+    tasks = report.pop("tasks")
+    print("tasks: " + ", ".join(f"{k} ({v} recording(s))" for k, v in tasks.items()))
     for name, info in report.items():
         speed = info["ego_speed"]
         speed_text = f"{speed[0]:.1f}-{speed[1]:.1f} m/s" if speed else "-"
