@@ -67,6 +67,19 @@ def _routes_xml(job: Job, route_length: float) -> str:
 </routes>"""
 
 
+def _sumo_args(
+    sumo: str, net_file: str, routes: Path, end: float, seed: int | None = None
+) -> list[str]:
+    """The command line of every simulation here: SL2015 sublanes, 0.1 s steps."""
+    args = [
+        sumo, "-n", net_file, "-r", str(routes),
+        "--step-length", str(STEP), "--lateral-resolution", str(LATERAL_RESOLUTION),
+        "--no-step-log", "true", "--no-warnings", "true",
+        "--collision.action", "warn", "--end", str(end),
+    ]  # fmt: skip
+    return args if seed is None else [*args, "--seed", str(seed)]
+
+
 def run(job: Job) -> dict:
     """Simulates and extracts scenarios; never raises (errors come back as text).
 
@@ -95,29 +108,7 @@ def _run(job: Job) -> list[dict]:
     with tempfile.TemporaryDirectory() as tmp:
         routes = Path(tmp) / "r.rou.xml"
         routes.write_text(_routes_xml(job, route_length))
-        libsumo.start(
-            [
-                job.sumo,
-                "-n",
-                job.net_file,
-                "-r",
-                str(routes),
-                "--step-length",
-                str(STEP),
-                "--lateral-resolution",
-                str(LATERAL_RESOLUTION),
-                "--seed",
-                str(job.seed),
-                "--no-step-log",
-                "true",
-                "--no-warnings",
-                "true",
-                "--collision.action",
-                "warn",
-                "--end",
-                str(duration),
-            ]  # fmt: skip
-        )
+        libsumo.start(_sumo_args(job.sumo, job.net_file, routes, duration, seed=job.seed))
         try:
             tracks = _record(libsumo, int(round(duration / STEP)))
         finally:
@@ -333,27 +324,7 @@ def _task_pass(job: TaskJob, vehicles: list[Vehicle], ego_id: str | None) -> dic
     with tempfile.TemporaryDirectory() as tmp:
         routes = Path(tmp) / "t.rou.xml"
         routes.write_text(_task_routes(vehicles, ego_id))
-        libsumo.start(
-            [
-                job.sumo,
-                "-n",
-                job.net_file,
-                "-r",
-                str(routes),
-                "--step-length",
-                str(STEP),
-                "--lateral-resolution",
-                str(LATERAL_RESOLUTION),
-                "--no-step-log",
-                "true",
-                "--no-warnings",
-                "true",
-                "--collision.action",
-                "warn",
-                "--end",
-                str((job.steps + 2) * STEP),
-            ]  # fmt: skip
-        )
+        libsumo.start(_sumo_args(job.sumo, job.net_file, routes, (job.steps + 2) * STEP))
         try:
             libsumo.simulationStep()  # inserts everyone at their start
             for v in vehicles:
