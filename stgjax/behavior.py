@@ -28,6 +28,10 @@ class Constraints:
       s_dot_max, s_dot_min: speed window [m/s] (DTT output).
       d_ddot_max: allowed lateral acceleration magnitude [m/s^2].
       v_rec: recommended speed [m/s] (FSPS output).
+      v_gap: the fastest speed that keeps the ego out of the lead's safety gap
+        [m/s]: braking at a_max_long from it still stops the closing-in before
+        the gap shrinks to s_safe (``v_lead`` once inside it, as line 9; large
+        without a lead). Not in the paper: our safety-gap rule (DESIGN.md).
     """
 
     s_ddot_dec_max: jax.Array
@@ -36,6 +40,7 @@ class Constraints:
     s_dot_min: jax.Array
     d_ddot_max: jax.Array
     v_rec: jax.Array
+    v_gap: jax.Array
 
 
 def lead_and_rear(
@@ -112,6 +117,11 @@ def routine1(
     both = lead & rear  # line 17
     d_ddot_max = jnp.where(both, 2 * a_lat, a_lat)  # line 18
     s_dot_max = jnp.where(both & (s_dot_min > s_dot_max), s_dot_min, s_dot_max)  # lines 19-20
+    # our safety-gap rule: close in on a lead only as fast as comfort braking can
+    # undo before the gap reaches s_safe, (v - v_lead)^2 <= 2 a_max_long (gap - s_safe)
+    room = s_lead - limits.s_safe
+    safe_room = jnp.where(room > 0, room, 1.0)  # sqrt has no gradient at 0
+    v_gap = v_lead + jnp.where(room > 0, jnp.sqrt(2.0 * a_long * safe_room), 0.0)
     return Constraints(
         s_ddot_dec_max=dec,
         s_ddot_acc_max=acc,
@@ -119,6 +129,7 @@ def routine1(
         s_dot_min=s_dot_min,
         d_ddot_max=d_ddot_max,
         v_rec=v_rec,
+        v_gap=v_gap,
     )
 
 

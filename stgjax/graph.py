@@ -45,9 +45,10 @@ def longitudinal_window(
 ) -> tuple[jax.Array, jax.Array]:
     """Reachable speed window of the next step, ``"kinematic"`` mode.
 
-    [max(s_dot_min, s_dot - a_dec dt), min(s_dot_max, s_dot + a_acc dt)]; when
-    that is empty the acceleration bound is kept and the speed moves as far
-    towards the window as it allows (a single speed).
+    [max(s_dot_min, s_dot - a_dec dt), min(s_dot_max, v_gap, s_dot + a_acc dt)]
+    (``v_gap``: the safety-gap rule of ``behavior.routine1``); when that is
+    empty the acceleration bound is kept and the speed moves as far towards
+    the window as it allows (a single speed).
 
     Args:
       s_dot: () current speed [m/s]; c: Routine 1 output; task: () int;
@@ -57,6 +58,7 @@ def longitudinal_window(
       (lo, hi) [m/s], lo <= hi.
     """
     w_lo, w_hi = speed_window(c, task)
+    w_hi = jnp.minimum(w_hi, c.v_gap)
     r_lo = s_dot - c.s_ddot_dec_max * dt
     r_hi = s_dot + c.s_ddot_acc_max * dt
     lo, hi = jnp.maximum(w_lo, r_lo), jnp.minimum(w_hi, r_hi)

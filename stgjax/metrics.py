@@ -81,9 +81,9 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
 
 
 def is_feasible(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> jax.Array:
-    """() bool: no collision and no kinematic violation over the horizon."""
+    """() bool: finite, no collision and no kinematic violation over the horizon."""
     bad = collisions(positions, scenario) | kinematic_violations(positions, scenario, cfg)
-    return ~jnp.any(bad)
+    return ~jnp.any(bad) & jnp.all(jnp.isfinite(positions))
 
 
 def min_time_to_collision(positions: jax.Array, scenario: Scenario, dt: float) -> jax.Array:
@@ -128,7 +128,7 @@ def evaluate(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> Me
         distance=positions[-1, 0] - positions[0, 0],
         collision=collision,
         kinematic_ok=kinematic_ok,
-        feasible=kinematic_ok & ~collision,
+        feasible=kinematic_ok & ~collision & jnp.all(jnp.isfinite(positions)),
         ttc_min=min_time_to_collision(positions, scenario, cfg.dt),
         max_accel_long=jnp.max(jnp.abs(acc[1:, 0])),
         max_accel_lat=jnp.max(jnp.abs(acc[1:, 1])),

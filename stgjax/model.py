@@ -225,6 +225,11 @@ class STGNet(nn.Module):
         )  # eq. (13)
         z = nn.elu(nn.Dense(c.mlp_hidden, name="mlp0")(phi))
         z = nn.Dense(2 * n_v, name="mlp1")(z)  # eq. (14)
+        if c.logit_norm is not None:  # bounded sharpness: no saturated softmax
+            z = z.reshape(2, n_v)
+            z = z - z.mean(-1, keepdims=True)
+            z = c.logit_norm * z / jnp.sqrt(jnp.mean(z**2, -1, keepdims=True) + 1.0)
+            z = z.reshape(-1)
         w_s, w_d = jax.nn.softmax(z[:n_v]), jax.nn.softmax(z[n_v:])  # eq. (15)
         y = jnp.stack([w_s @ v_s, w_d @ v_d])  # eq. (16)
         attention = jnp.where(actor_mask, alpha.mean(-1), 0.0)

@@ -36,13 +36,17 @@ class Rollout:
 
     Attributes:
       positions: (N+1, 2) [m]; u_o, u_v: (N,) per-step potentials;
-      attention: (N, A); loss: () U_total.
+      jerk: (N, 2) [m/s^3]; attention: (N, A); u_total: () eq. (21);
+      loss: () the optimised objective, U_total plus the comfort term
+      ``cfg.comfort`` * sum_k |J_k|^2.
     """
 
     positions: jax.Array
     u_o: jax.Array
     u_v: jax.Array
+    jerk: jax.Array
     attention: jax.Array
+    u_total: jax.Array
     loss: jax.Array
 
 
@@ -104,7 +108,8 @@ def rollout(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Rollout:
         u_o, u_v = potentials.step_potentials(
             y, vel[0], s_dot_max, act_next, val_next, reach_s, cfg.potential
         )
-        return jnp.concatenate([y, vel, acc]), (y, u_o, u_v, attention)
+        jerk = (acc - state[4:]) / cfg.dt
+        return jnp.concatenate([y, vel, acc]), (y, u_o, u_v, jerk, attention)
 
     xs = (
         scenario.actors[:-1],
@@ -114,9 +119,11 @@ def rollout(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Rollout:
         scenario.actor_valid[1:],
     )
     state0 = jnp.concatenate([scenario.ego, scenario.ego_accel])
-    _, (ys, u_o, u_v, attention) = jax.lax.scan(step, state0, xs)
+    _, (ys, u_o, u_v, jerk, attention) = jax.lax.scan(step, state0, xs)
     positions = jnp.concatenate([scenario.ego[None, :2], ys])
-    return Rollout(positions, u_o, u_v, attention, jnp.sum(u_o + u_v))
+    u_total = jnp.sum(u_o + u_v)
+    loss = u_total + cfg.comfort * jnp.sum(jerk**2)
+    return Rollout(positions, u_o, u_v, jerk, attention, u_total, loss)
 
 
 def optimiser(cfg: PlannerConfig) -> optax.GradientTransformation:
@@ -149,66 +156,86 @@ def _init(
     return params, optimiser(cfg).init(params)
 
 
+def better(feasible: jax.Array, loss: jax.Array, than_feasible: jax.Array, than_loss: jax.Array):
+    """() bool: feasibility first, then the lower loss (NaN never wins)."""
+    return (feasible & ~than_feasible) | ((feasible == than_feasible) & (loss < than_loss))
+
+
+@flax.struct.dataclass
+class _Best:
+    """The best iterate so far of one optimisation."""
+
+    params: Any
+    positions: jax.Array
+    attention: jax.Array
+    loss: jax.Array
+    u_total: jax.Array
+    feasible: jax.Array
+    it: jax.Array
+
+
 def _optimise(params: Any, opt_state: Any, scenario: Scenario, cfg: PlannerConfig) -> Plan:
+    """Up to K Adam steps from ``params``; keeps the best iterate (``better``).
+
+    Stops early once the best loss has improved by less than ``tol`` (relative)
+    over the last ``patience`` steps, so under ``lax.map`` a converged
+    scenario costs no more steps.
+    """
     shifted, s0 = _shift(scenario)
     tx = optimiser(cfg)
+    o = cfg.optimiser
 
-    def objective(p):
+    def evaluate(p, it):
         out = rollout(p, shifted, cfg)
-        return out.loss, out
-
-    def candidate(p, out, it):
         feasible = metrics.is_feasible(out.positions, shifted, cfg)
-        return dict(
-            params=p,
-            positions=out.positions,
-            attention=out.attention,
-            loss=out.loss,
-            feasible=feasible,
-            it=it,
-        )
+        return out.loss, _Best(p, out.positions, out.attention, out.loss, out.u_total, feasible, it)
 
-    def keep_better(new, old):
-        # feasibility first, then the lower loss (NaN never wins)
-        better = (new["feasible"] & ~old["feasible"]) | (
-            (new["feasible"] == old["feasible"]) & (new["loss"] < old["loss"])
-        )
-        return jax.tree.map(lambda a, b: jnp.where(better, a, b), new, old)
+    def keep(new: _Best, old: _Best) -> _Best:
+        b = better(new.feasible, new.loss, old.feasible, old.loss)
+        return jax.tree.map(lambda a, c: jnp.where(b, a, c), new, old)
 
-    def step(carry, it):
-        p, s, best = carry
-        (loss, out), grads = jax.value_and_grad(objective, has_aux=True)(p)
-        best = keep_better(candidate(p, out, it), best)
+    def running(carry):
+        it, _, _, _, _, anchor, since = carry
+        return (it < o.iters) & (since < o.patience)
+
+    def step(carry):
+        it, p, s, best, history, anchor, since = carry
+        (loss, new), grads = jax.value_and_grad(evaluate, has_aux=True)(p, it)
+        best = keep(new, best)
+        # converged: the best (feasible) loss moved less than tol in `patience` steps
+        moved = best.feasible != anchor[1]
+        moved |= best.loss < anchor[0] - o.tol * jnp.abs(anchor[0])
+        anchor = jax.tree.map(
+            lambda a, b: jnp.where(moved, a, b), (best.loss, best.feasible), anchor
+        )
+        since = jnp.where(moved, 0, since + 1)
         updates, s = tx.update(grads, s, p)
-        return (optax.apply_updates(p, updates), s, best), loss
+        history = history.at[it].set(loss)
+        return it + 1, optax.apply_updates(p, updates), s, best, history, anchor, since
 
-    iters = cfg.optimiser.iters
-    shapes = jax.eval_shape(functools.partial(rollout, cfg=cfg), params, shifted)
-    worst = dict(
-        params=params,
-        positions=jnp.zeros(shapes.positions.shape),
-        attention=jnp.zeros(shapes.attention.shape),
-        loss=jnp.float32(jnp.inf),
-        feasible=jnp.bool_(False),
-        it=jnp.int32(-1),
-    )
-    (p, s, best), history = jax.lax.scan(
-        step, (params, opt_state, worst), jnp.arange(iters, dtype=jnp.int32)
-    )
-    best = keep_better(candidate(p, rollout(p, shifted, cfg), jnp.int32(iters)), best)
-    positions = best["positions"].at[:, 0].add(s0)
+    _, worst = jax.eval_shape(evaluate, params, jnp.int32(0))
+    worst = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), worst)
+    worst = worst.replace(params=params, loss=jnp.float32(jnp.inf), it=jnp.int32(-1))
+    history = jnp.full((o.iters,), jnp.nan, jnp.float32)
+    anchor = (jnp.float32(jnp.inf), jnp.bool_(False))
+    carry = (jnp.int32(0), params, opt_state, worst, history, anchor, jnp.int32(0))
+    it, p, s, best, history, _, _ = jax.lax.while_loop(running, step, carry)
+    best = keep(evaluate(p, it)[1], best)
+    positions = best.positions.at[:, 0].add(s0)
     vel, acc, jerk = metrics.kinematics(positions, scenario, cfg.dt)
     return Plan(
         positions=positions,
         velocities=vel,
         accelerations=acc,
         jerk=jerk,
-        attention=best["attention"],
-        loss=best["loss"],
+        attention=best.attention,
+        loss=best.u_total,
+        objective=best.loss,
         loss_history=history,
-        feasible=best["feasible"],
-        best_iter=best["it"],
-        params=best["params"],
+        feasible=best.feasible,
+        best_iter=best.it,
+        steps=it,
+        params=best.params,
         opt_state=s,
         attempts=jnp.int32(1),
     )
@@ -236,14 +263,13 @@ def _plan_one(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> Plan:
     def again(carry):
         r, plan = carry
         new = attempt(r)
-        better = (new.feasible & ~plan.feasible) | (
-            (new.feasible == plan.feasible) & (new.loss < plan.loss)
-        )
-        return r + 1, jax.tree.map(lambda a, b: jnp.where(better, a, b), new, plan)
+        b = better(new.feasible, new.objective, plan.feasible, plan.objective)
+        kept = jax.tree.map(lambda a, c: jnp.where(b, a, c), new, plan)
+        return r + 1, kept.replace(steps=plan.steps + new.steps)
 
     shapes = jax.eval_shape(attempt, jnp.int32(0))
     empty = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-    empty = empty.replace(loss=jnp.float32(jnp.inf), feasible=jnp.bool_(False))
+    empty = empty.replace(objective=jnp.float32(jnp.inf), feasible=jnp.bool_(False))
     _, plan = jax.lax.while_loop(needed, again, (jnp.int32(0), empty))
     return plan
 

@@ -55,6 +55,12 @@ class ModelConfig:
       attention: ``"dense"`` (block-dense masked attention on the fixed STG
         layout, the default, fastest on CPU) or ``"segment"`` (jraph-style
         segment softmax over the GraphsTuple's edge list; works on any graph).
+      logit_norm: the output logits of each softmax (eq. 15) are centred and
+        scaled to this root-mean-square, z <- logit_norm z / sqrt(mean(z^2) + 1),
+        which bounds how sharply the softmax can pick one virtual node (at 3.0
+        a single node can still take > 0.999 of the weight) and keeps its
+        gradient alive; None: the raw logits of eq. (14), which Adam drives
+        into saturation within a few steps.
     """
 
     n_virtual: int = 9
@@ -63,6 +69,7 @@ class ModelConfig:
     layers: int = 2
     mlp_hidden: int = 64
     attention: str = "dense"
+    logit_norm: float | None = 3.0
 
     def __post_init__(self):
         _positive(self, "n_virtual", minimum=2)
@@ -74,6 +81,10 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.width={self.width} must be divisible by heads={self.heads}"
             )
+        if self.logit_norm is not None and not (
+            np.isfinite(self.logit_norm) and self.logit_norm > 0
+        ):
+            raise ValueError(f"ModelConfig.logit_norm={self.logit_norm} must be > 0 or None")
         if self.attention not in ("dense", "segment"):
             raise ValueError(f"ModelConfig.attention={self.attention!r}: use 'dense' or 'segment'")
 
@@ -123,19 +134,28 @@ class OptimiserConfig:
       clip_norm: global gradient-norm clip applied before Adam.
       restarts: when no iterate is feasible, re-initialise the weights (from
         ``fold_in(key, r)``) and optimise again, at most this many times.
+      patience, tol: early stop: an attempt ends once its best objective
+        (feasible first) has fallen by less than ``tol`` (relative) over
+        ``patience`` consecutive steps; ``patience >= iters`` never stops early.
     """
 
     iters: int = 30
-    learning_rate: float = 1e-2
+    learning_rate: float = 3e-3
     clip_norm: float = 10.0
     restarts: int = 2
+    patience: int = 10
+    tol: float = 1e-3
 
     def __post_init__(self):
-        _positive(self, "iters")
+        for name in ("iters", "patience"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"OptimiserConfig.{name}={value!r} must be an int >= 1")
         if not isinstance(self.restarts, int) or self.restarts < 0:
             raise ValueError(f"OptimiserConfig.restarts={self.restarts} must be an int >= 0")
         _positive(self, "learning_rate")
         _positive(self, "clip_norm")
+        _positive(self, "tol", minimum=0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -165,13 +185,17 @@ class PlannerConfig:
         (5)-(10) read literally).
       jerk_max: comfort jerk bound of the kinematic windows [m/s^3], doubled
         while an actor is inside the safety gap; None for no bound.
+      comfort: weight of the comfort term added to U_total in the planner's
+        objective, ``comfort * sum_k |J_k|^2`` [s^6/m^2] (the jerk J by finite
+        differences from the initial acceleration); 0 for the paper's loss alone.
       model, potential, optimiser, tolerance: nested settings.
     """
 
     horizon: int = 50
     dt: float = 0.1
     virtual_nodes: str = "kinematic"
-    jerk_max: float | None = 1.0
+    jerk_max: float | None = None
+    comfort: float = 1e-3
     model: ModelConfig = ModelConfig()
     potential: PotentialConfig = PotentialConfig()
     optimiser: OptimiserConfig = OptimiserConfig()
@@ -181,6 +205,7 @@ class PlannerConfig:
         _positive(self, "horizon")
         if not (np.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"PlannerConfig.dt={self.dt} must be a positive time step in s")
+        _positive(self, "comfort", minimum=0.0)
         if self.jerk_max is not None and not (np.isfinite(self.jerk_max) and self.jerk_max > 0):
             raise ValueError(f"PlannerConfig.jerk_max={self.jerk_max} must be > 0 m/s^3 or None")
         if self.virtual_nodes not in ("kinematic", "paper"):
@@ -409,10 +434,14 @@ class Plan:
       attention: (N, A) ego<-actor attention coefficients (last layer, mean
         over heads), 0 on empty slots.
       loss: () U_total of the returned plan (eq. 21).
-      loss_history: (K,) U_total at each optimiser step.
+      objective: () what the optimiser minimised for it: U_total plus the
+        comfort term (``PlannerConfig.comfort``).
+      loss_history: (K,) the objective at each optimiser step of the attempt
+        the plan comes from; NaN after an early stop.
       feasible: () bool, the returned plan passed ``metrics.evaluate``.
-      best_iter: () int32, the optimiser step the plan comes from (K = the
-        final weights).
+      best_iter: () int32, the optimiser step the plan comes from (``steps``
+        of its attempt = the final weights).
+      steps: () int32, optimiser steps taken, over all attempts.
       params: the network weights that produced the plan (for warm starts).
       opt_state: the optimiser state after the last step (for warm starts).
       attempts: () int32, initialisations tried (1 + restarts used).
@@ -424,9 +453,11 @@ class Plan:
     jerk: jax.Array
     attention: jax.Array
     loss: jax.Array
+    objective: jax.Array
     loss_history: jax.Array
     feasible: jax.Array
     best_iter: jax.Array
+    steps: jax.Array
     params: Any
     opt_state: Any
     attempts: jax.Array

@@ -1,0 +1,147 @@
+"""Does the online optimisation optimise? K, comfort and jerk studies on tuning scenarios.
+
+    python benchmarks/optimiser.py [--seed 100] [--n 30] [--study iters,comfort]
+
+On SUMO scenarios of a tuning seed (never the benchmark's seed 0), per
+density: the median U_total (eq. 21) of STG's plans and of MFP's, the
+fraction of scenarios where STG's U_total is the lower, median risk,
+discomfort and distance of the feasible plans, the optimiser steps used
+(early stop), the median step of the returned iterate, and seconds per plan
+(steady state, the batch split over 2 host devices unless XLA_FLAGS says
+otherwise). ``--study iters`` varies K with early stopping off; ``comfort``
+compares the comfort choices (the comfort term's weight, hard jerk bounds).
+Prints a Markdown table per study.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+DENSITIES = ("low", "medium", "high")
+
+
+def scenarios(seed: int, n: int):
+    import stgjax
+
+    return {d: stgjax.scenarios.traffic(d, n, seed=seed, progress=False) for d in DENSITIES}
+
+
+def mfp_scores(batches, cfg):
+    from stgjax import evaluate, potentials
+    from stgjax.baselines import frenet_plan_batch
+
+    out = {}
+    for d, b in batches.items():
+        m = frenet_plan_batch(b, cfg)
+        ev = jax.vmap(evaluate, in_axes=(0, 0, None))(m.positions, b, cfg)
+        u = jax.vmap(potentials.u_total, in_axes=(0, 0, None))(m.positions, b, cfg)
+        out[d] = dict(u=np.asarray(u), ok=np.asarray(ev.feasible & m.found), ev=ev)
+    return out
+
+
+def row(label: str, cfg, batches, mfp, key) -> list[str]:
+    import stgjax
+    from stgjax import potentials
+
+    cells, u_s, u_m, wins, wall, n = [], [], [], [], 0.0, 0
+    extra = {"steps": [], "best": [], "feasible": 0}
+    for d, b in batches.items():
+        jax.block_until_ready(stgjax.plan_batch(jax.tree.map(lambda x: x[:2], b), cfg, key))
+        t0 = time.perf_counter()
+        plans = jax.block_until_ready(stgjax.plan_batch(b, cfg, key))
+        wall += time.perf_counter() - t0
+        n += b.ego.shape[0]
+        ev = jax.vmap(stgjax.evaluate, in_axes=(0, 0, None))(plans.positions, b, cfg)
+        u = np.asarray(jax.vmap(potentials.u_total, in_axes=(0, 0, None))(plans.positions, b, cfg))
+        ok = np.asarray(ev.feasible)
+        extra["feasible"] += int(ok.sum())
+        extra["steps"] += np.asarray(plans.steps).tolist()
+        extra["best"] += np.asarray(plans.best_iter).tolist()
+        u_s.append(np.median(u[ok]))
+        u_m.append(np.median(mfp[d]["u"][mfp[d]["ok"]]))
+        wins.append(np.mean(u < mfp[d]["u"]))
+        risk, disc, dist = (
+            np.median(np.asarray(x)[ok]) for x in (ev.risk, ev.discomfort, ev.distance)
+        )
+        cells.append(f"{risk:.2f} / {disc:.2f} / {dist:.1f}")
+    return [
+        label,
+        f"{extra['feasible']}/{n}",
+        " / ".join(f"{x:.1f}" for x in u_s),
+        " / ".join(f"{x:.0%}" for x in wins),
+        *cells,
+        f"{np.mean(extra['steps']):.1f}",
+        f"{np.median(extra['best']):.0f}",
+        f"{wall / n:.3f}",
+    ]
+
+
+HEADER = (
+    "| choice | STG feasible | median U_total (low / medium / high) | STG U_total < MFP's "
+    "| low: risk / discomfort / distance | medium | high | steps used (mean) "
+    "| best_iter (median) | s per plan |"
+)
+
+
+def main(argv: list[str] | None = None) -> int:
+    if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        jax.config.update("jax_num_cpu_devices", 2)
+    import stgjax
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, default=100, help="tuning seed (not the bench's 0)")
+    ap.add_argument("--n", type=int, default=30, help="scenarios per density")
+    ap.add_argument("--study", default="iters,comfort")
+    args = ap.parse_args(argv)
+    if args.seed == 0:
+        print("note: seed 0 is the benchmark's seed; tune on another", file=sys.stderr)
+    base = stgjax.PlannerConfig()
+    batches = scenarios(args.seed, args.n)
+    mfp = mfp_scores(batches, base)
+    key = jax.random.key(args.seed)
+    mu = [np.median(mfp[d]["u"][mfp[d]["ok"]]) for d in DENSITIES]
+    print(f"seed {args.seed}, {args.n} scenarios per density, {jax.device_count()} devices")
+    print(f"MFP median U_total (low / medium / high): {' / '.join(f'{x:.1f}' for x in mu)}")
+    cells = []
+    for d in DENSITIES:
+        ev = mfp[d]["ev"]
+        ok = mfp[d]["ok"]
+        cells.append(
+            f"{np.median(ev.risk[ok]):.2f} / {np.median(ev.discomfort[ok]):.2f} / "
+            f"{np.median(ev.distance[ok]):.1f}"
+        )
+    print(f"MFP risk / discomfort / distance (low, medium, high): {'; '.join(cells)}\n")
+    studies = {}
+    no_stop = base.optimiser.__class__(
+        **{**vars(base.optimiser), "patience": base.optimiser.iters + 10**6}
+    )
+    studies["iters"] = [
+        (f"K = {k}, no early stop", base.replace(optimiser=no_stop).replace(iters=k))
+        for k in (5, 10, 30, 100)
+    ] + [(f"K = {base.optimiser.iters}, default early stop", base)]
+    studies["comfort"] = [
+        (f"comfort {w:g}, no jerk bound", base.replace(comfort=w, jerk_max=None))
+        for w in (0.0, 1e-3, 3e-3, 1e-2, 3e-2)
+    ] + [
+        (f"comfort 0, jerk bound {j:g} m/s³", base.replace(comfort=0.0, jerk_max=j))
+        for j in (1.0, 2.0, 3.0)
+    ]
+    for name in args.study.split(","):
+        print(f"### {name}\n\n{HEADER}\n|{'---|' * 10}")
+        for label, cfg in studies[name]:
+            print("| " + " | ".join(row(label, cfg, batches, mfp, key)) + " |", flush=True)
+        print()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,170 @@
+"""The online optimisation optimises: bounded logits, a loss that falls with K, the
+comfort term, early stopping and the safety-gap rule (one rule for every planner)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import SMALL, T, constant_speed_actors, traffic_scenario
+
+import stgjax
+from stgjax import behavior, metrics, planner
+from stgjax.model import STGNet
+from stgjax.types import DTT, Limits
+
+
+def _net_grad_norm(cfg, scale):
+    """Gradient norm of the first step's lateral output w.r.t. the weights,
+    with every weight multiplied by ``scale`` (large: logits far from 0)."""
+    sc = traffic_scenario(3)
+    params, _ = planner.init(sc, cfg, jax.random.key(0))
+    params = jax.tree.map(lambda x: scale * x, params)
+    shifted, _ = planner._shift(sc)
+
+    def first_y(p):
+        return planner.rollout(p, shifted, cfg).positions[1, 1]
+
+    return float(jnp.sqrt(sum(jnp.sum(g**2) for g in jax.tree.leaves(jax.grad(first_y)(params)))))
+
+
+def test_normalised_logits_keep_the_gradient_of_large_weights():
+    # raw logits (eq. 14 as printed): weights 30x their initial scale saturate the
+    # softmax and the gradient vanishes; normalised logits keep it of order 1e-2+
+    raw = dataclasses.replace(SMALL, model=dataclasses.replace(SMALL.model, logit_norm=None))
+    assert _net_grad_norm(raw, 30.0) < 1e-6
+    assert _net_grad_norm(SMALL, 30.0) > 1e-3
+
+
+def test_normalised_logits_bound_the_softmax_but_reach_the_window_ends():
+    # a one-hot logit 1e4 among 5: centred (0.8, -0.2 x 4) x 1e4, RMS 0.4e4, so
+    # z -> 3 z / sqrt(mean(z^2) + 1) = (6, -1.5 x 4) and the weight is, by hand,
+    # e^6 / (e^6 + 4 e^-1.5) = 0.99777: sharp enough to reach a window's end
+    cfg = SMALL.model
+    assert cfg.logit_norm == 3.0 and cfg.n_virtual == 5
+    net = STGNet(cfg)
+    sc = traffic_scenario(3)
+    params, _ = planner.init(sc, SMALL, jax.random.key(0))
+    head = params["params"]["mlp1"]
+    # the output layer's bias alone sets the logits: a one-hot pattern on node 0
+    # of the longitudinal softmax and a uniform lateral one
+    bias = jnp.zeros(10).at[0].set(1e4)
+    forced = {
+        **params,
+        "params": {
+            **params["params"],
+            "mlp1": {"kernel": jnp.zeros_like(head["kernel"]), "bias": bias},
+        },
+    }
+    v_s = jnp.arange(5.0)  # node j at j metres
+    v_d = jnp.zeros(5)
+    g = stgjax.graph.build_graph(sc.ego, sc.actors[1], sc.actor_valid[1], v_s, v_d, 0.1)
+    y, _ = net.apply(forced, g, v_s, v_d)
+    w0 = np.exp(6.0) / (np.exp(6.0) + 4 * np.exp(-1.5))
+    want = (1 - w0) / 4 * (1 + 2 + 3 + 4)  # the other nodes share the rest
+    np.testing.assert_allclose(float(y[0]), want, rtol=1e-4)
+    assert 0.99 < w0 < 1.0
+
+
+SCENARIOS = [traffic_scenario(s, n_actors=14) for s in range(40, 48)]
+
+
+def _plans(iters):
+    no_stop = dataclasses.replace(SMALL.optimiser, iters=iters, patience=1000)
+    return stgjax.plan_batch(stgjax.stack(SCENARIOS), dataclasses.replace(SMALL, optimiser=no_stop))
+
+
+@pytest.fixture(scope="module")
+def long_plans():
+    return _plans(30)
+
+
+def test_the_loss_after_k_steps_is_below_the_first(long_plans):
+    history = np.asarray(long_plans.loss_history)
+    assert np.all(np.isfinite(history)) and np.all(np.asarray(long_plans.steps) == 30)
+    # better weights than the initial ones in most scenarios, never worse
+    best = np.asarray(long_plans.objective)
+    assert np.all(best <= history[:, 0] * (1 + 1e-5))
+    assert np.sum(best < 0.99 * history[:, 0]) >= 5
+
+
+def test_more_steps_give_a_better_plan(long_plans):
+    # K = 5 and K = 30 share their first 5 steps; before the logits were
+    # normalised, K = 5, 30 and 100 gave identical plans
+    short = _plans(5)
+    assert np.all(np.asarray(long_plans.feasible)) and np.all(np.asarray(short.feasible))
+    ratio = np.asarray(long_plans.objective) / np.asarray(short.objective)
+    assert np.all(ratio <= 1 + 1e-4)  # float32: separately compiled programs
+    assert np.sum(ratio < 0.999) >= 5
+
+
+def test_early_stop_ends_a_converged_attempt():
+    # on an empty road the neutral-ish plan converges fast: patience 3 stops it
+    sc = stgjax.make_scenario([0.0, 0.0, 22.0, 0.0])
+    opt = dataclasses.replace(SMALL.optimiser, iters=40, patience=3, tol=1e-2)
+    p = stgjax.plan(sc, dataclasses.replace(SMALL, optimiser=opt))
+    steps = int(p.steps)
+    assert int(p.attempts) == 1 and 3 <= steps < 40
+    history = np.asarray(p.loss_history)
+    assert np.all(np.isfinite(history[:steps])) and np.all(np.isnan(history[steps:]))
+    assert int(p.best_iter) <= steps
+
+
+def test_objective_is_u_total_plus_the_comfort_term():
+    sc = traffic_scenario(5)
+    cfg = SMALL.replace(comfort=0.01)
+    params, _ = planner.init(sc, cfg, jax.random.key(2))
+    shifted, _ = planner._shift(sc)
+    out = planner.rollout(params, shifted, cfg)
+    # independent: the jerk of the positions by backward differences (metrics)
+    _, _, jerk = metrics.kinematics(out.positions, shifted, cfg.dt)
+    u_total = stgjax.potentials.u_total(out.positions, shifted, cfg)
+    np.testing.assert_allclose(out.u_total, u_total, rtol=1e-4)
+    comfort = 0.01 * np.sum(np.asarray(jerk[1:]) ** 2)
+    np.testing.assert_allclose(out.loss, u_total + comfort, rtol=1e-3)
+
+
+# ------------------------------------------------------------------ the safety gap
+
+LIM = Limits.create(v_max=25.0, v_min=0.0, a_max_long=2.0, s_safe=10.0)
+
+
+@pytest.mark.parametrize(
+    "s_lead, v_lead, want",
+    [
+        (28.0, 12.0, 12.0 + np.sqrt(2 * 2.0 * 18.0)),  # (v - v_lead)^2 <= 2 a (gap - s_safe)
+        (10.0, 12.0, 12.0),  # at the gap: no closing in
+        (4.0, 12.0, 12.0),  # inside: Routine 1's line 9 speed, v_lead
+    ],
+)
+def test_gap_speed_by_hand(s_lead, v_lead, want):
+    c = behavior.routine1(s_lead, 1e6, v_lead, 0.0, LIM, jnp.int32(DTT))
+    np.testing.assert_allclose(float(c.v_gap), want, rtol=1e-6)
+    g = jax.grad(lambda s: behavior.routine1(s, 1e6, v_lead, 0.0, LIM, jnp.int32(DTT)).v_gap)
+    assert np.isfinite(float(g(jnp.float32(s_lead))))
+
+
+def test_closing_in_on_a_lead_is_infeasible_for_any_trajectory():
+    # a lead 40 m ahead (bumper gap 35.5 m, 25.5 m beyond s_safe) at 10 m/s; the
+    # same test scores every planner. Matching its speed from 20 m/s at a
+    # constant deceleration a closes in by 10^2 / (2 a): 35.7 m at 1.4 m/s^2
+    # (into the safety gap: infeasible), 17.9 m at 2.8 m/s^2 (outside: feasible)
+    actors, speed = constant_speed_actors([40.0], [0.0], [10.0])
+    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], actors, speed)
+    cfg = stgjax.PlannerConfig()
+    fast = jnp.asarray(np.stack([20 * T, 0 * T], 1), jnp.float32)
+    assert not bool(metrics.is_feasible(fast, sc, cfg))
+    for a, ok in ((1.4, False), (2.8, True)):
+        v = np.maximum(20 - a * T, 10.0)
+        s = np.concatenate([[0.0], np.cumsum(v[1:] * 0.1)])
+        pos = jnp.asarray(np.stack([s, 0 * T], 1), jnp.float32)
+        assert bool(metrics.is_feasible(pos, sc, cfg)) is ok, a
+
+
+def test_non_finite_trajectories_are_infeasible():
+    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0])
+    nan = jnp.full((51, 2), jnp.nan)
+    m = stgjax.evaluate(nan, sc, stgjax.PlannerConfig())
+    assert not bool(m.feasible)
+    assert not bool(metrics.is_feasible(nan, sc, stgjax.PlannerConfig()))
