@@ -50,14 +50,16 @@ def mfp_scores(batches, cfg):
 
 def row(label: str, cfg, batches, mfp, key) -> list[str]:
     import stgjax
-    from stgjax import potentials
+    from stgjax import planner, potentials
 
     cells, u_s, u_m, wins, wall, n = [], [], [], [], 0.0, 0
     extra = {"steps": [], "best": [], "feasible": 0}
+    compiled = None
     for d, b in batches.items():
-        jax.block_until_ready(stgjax.plan_batch(jax.tree.map(lambda x: x[:2], b), cfg, key))
+        fn, args, finish = planner._prepare(b, cfg, key, None, "map")
+        compiled = compiled or fn.lower(*args).compile()  # same shapes for every density
         t0 = time.perf_counter()
-        plans = jax.block_until_ready(stgjax.plan_batch(b, cfg, key))
+        plans = jax.block_until_ready(finish(compiled(*args)))
         wall += time.perf_counter() - t0
         n += b.ego.shape[0]
         ev = jax.vmap(stgjax.evaluate, in_axes=(0, 0, None))(plans.positions, b, cfg)
@@ -130,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     ] + [(f"K = {base.optimiser.iters}, default early stop", base)]
     studies["comfort"] = [
         (f"comfort {w:g}, no jerk bound", base.replace(comfort=w, jerk_max=None))
-        for w in (0.0, 1e-3, 3e-3, 1e-2, 3e-2)
+        for w in (0.0, 1e-3, 2e-3, 3e-3, 5e-3, 1e-2)
     ] + [
         (f"comfort 0, jerk bound {j:g} m/s³", base.replace(comfort=0.0, jerk_max=j))
         for j in (1.0, 2.0, 3.0)

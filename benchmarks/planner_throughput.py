@@ -55,18 +55,17 @@ def measure(cfg, batch, devices) -> dict:
 
     n = batch.ego.shape[0]
     n_dev = min(len(devices), n)
-    pad = (-n) % n_dev
     fn, args, _ = planner._prepare(batch, cfg, jax.random.key(0), len(devices), "map")
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(*args))  # warm
     t0 = time.perf_counter()
-    jax.block_until_ready(compiled(*args))
+    plans = jax.block_until_ready(compiled(*args))
     wall = time.perf_counter() - t0
     return dict(
         n=n, devices=n_dev, compile_s=compile_s, wall_s=wall, plans_per_s=n / wall,
-        ms_per_step=1e3 * wall * n_dev / (n + pad) / cfg.optimiser.iters,
+        ms_per_step=1e3 * wall * n_dev / float(np.sum(plans.steps)),  # early stops counted
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     )  # fmt: skip
 

@@ -51,6 +51,9 @@ def run(name: str, task, cfg, execute: int, replan_iters: int, out: Path) -> dic
         speed_kmh=(round(float(speed.min()), 1), round(float(speed.max()), 1)),
         final_kmh=round(float(speed[-1]), 1),
         min_gap_m=round(float(gap.min()), 2),
+        # offset from the path (the target lane's centre line at the end)
+        final_d_m=round(float(pos[-1, 1]), 2),
+        max_abs_d_last_5s_m=round(float(np.abs(pos[-50:, 1]).max()), 2),
         wall_s=round(wall, 2),
     )
     net = sumolib.net.readNet(dict(task.meta)["net_file"], withInternal=True)

@@ -46,6 +46,7 @@ PAPER = {  # Table II: median discomfort [m/s^3], risk, distance [m]; success ra
 }
 PLANNERS = ("STG", "MFP", "SL2015")
 METRICS = ("discomfort", "risk", "distance")
+SCORES = (*METRICS, "u_total")  # U_total: eq. (21), the objective all planners are ranked by
 
 
 def _init_distributed(args: argparse.Namespace) -> None:
@@ -77,7 +78,9 @@ def summarize(per: dict[str, np.ndarray]) -> dict[str, float]:
     ok = np.asarray(per["feasible"], bool)
     out: dict[str, float] = dict(n=int(ok.size), n_success=int(ok.sum()))
     out["success_rate"] = float(ok.mean()) if ok.size else float("nan")
-    for name in METRICS:
+    for name in SCORES:
+        if name not in per:
+            continue
         x = np.asarray(per[name], float)[ok]
         if x.size:
             q1, q3 = np.percentile(x, [25, 75])
@@ -96,7 +99,10 @@ def _metrics_table(positions, batch, cfg) -> dict[str, np.ndarray]:
     m = jax.jit(jax.vmap(stgjax.evaluate, in_axes=(0, 0, None)), static_argnums=2)(
         positions, batch, cfg
     )
-    return {k: np.array(v) for k, v in vars(m).items()}
+    u = jax.jit(jax.vmap(stgjax.potentials.u_total, in_axes=(0, 0, None)), static_argnums=2)(
+        positions, batch, cfg
+    )
+    return {**{k: np.array(v) for k, v in vars(m).items()}, "u_total": np.array(u)}
 
 
 def _timeit(fn, repeats: int) -> float:
@@ -124,9 +130,9 @@ def _fmt(x: Any, digits: int = 2) -> str:
 def table(results: dict) -> str:
     """Table II as Markdown, ours beside the paper's."""
     lines = [
-        "| density | planner | success | discomfort [m/s³] | risk | distance [m] "
+        "| density | planner | success | discomfort [m/s³] | risk | distance [m] | U_total "
         "| paper success | paper discomfort | paper risk | paper distance |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for density, per in results.items():
         for planner, r in per.items():
@@ -135,7 +141,9 @@ def table(results: dict) -> str:
             lines.append(
                 f"| {density} | {planner} | {r['success_rate']:.0%} ({r['n_success']}/{r['n']}) "
                 f"| {_fmt(r['discomfort_median'])} | {_fmt(r['risk_median'])} "
-                f"| {_fmt(r['distance_median'])} | " + " | ".join(paper) + " |"
+                f"| {_fmt(r['distance_median'])} | {_fmt(r.get('u_total_median'), 1)} | "
+                + " | ".join(paper)
+                + " |"
             )
     return "\n".join(lines)
 
@@ -221,13 +229,17 @@ def run(args: argparse.Namespace) -> dict:
         per_scenario[density] = {
             p: {
                 name: per_all[p][name][sl].tolist()
-                for name in (*METRICS, "feasible", "collision", "kinematic_ok")
+                for name in (*SCORES, "feasible", "collision", "kinematic_ok")
             }
             for p in PLANNERS
         }
         results[density] = {
-            p: summarize({m: per_all[p][m][sl] for m in (*METRICS, "feasible")}) for p in PLANNERS
+            p: summarize({m: per_all[p][m][sl] for m in (*SCORES, "feasible")}) for p in PLANNERS
         }
+        # the paper's objective, scenario by scenario: how often STG's plan is the cheaper
+        results[density]["STG"]["u_total_below_mfp"] = float(
+            np.mean(per_all["STG"]["u_total"][sl] < per_all["MFP"]["u_total"][sl])
+        )
         for i in np.flatnonzero(~per_all["STG"]["feasible"][sl]):
             cause = "collision" if per_all["STG"]["collision"][start + i] else "kinematic limit"
             failures.append(dict(density=density, index=int(i), cause=cause))
@@ -306,13 +318,15 @@ def run(args: argparse.Namespace) -> dict:
             "compile_s": compile_s,
             "stg_wall_s": stg_wall,
             "plans_per_s": n / stg_wall,
-            "ms_per_optimiser_step": 1e3 * stg_wall * n_dev / n / cfg.optimiser.iters,
+            "ms_per_optimiser_step": 1e3 * stg_wall * n_dev / float(np.sum(plans.steps)),
             "batch1_latency_ms": 1e3 * batch1,
             "replan_latency_ms": 1e3 * replan,
             "mfp_wall_s": mfp_wall,
             "mfp_first_call_s": mfp_first,
             "mfp_candidates_per_s": float(np.sum(np.asarray(mfp_plans.n_candidates)) / mfp_wall),
             "stg_restarted": int(np.sum(np.asarray(plans.attempts) > 1)),
+            "stg_steps_mean": float(np.mean(np.asarray(plans.steps))),
+            "stg_steps_max": int(np.max(np.asarray(plans.steps))),
             "phases_s": phases,
         },
         "paper": PAPER,
@@ -352,6 +366,13 @@ def markdown(report: dict) -> str:
         "successful plans.",
         "",
         table(report["results"]),
+        "",
+        "STG's U_total below MFP's (scenario by scenario): "
+        + ", ".join(
+            f"{d} {r['STG']['u_total_below_mfp']:.0%}" for d, r in report["results"].items()
+        )
+        + f". Optimiser steps used per plan: mean {t['stg_steps_mean']:.1f}, "
+        f"max {t['stg_steps_max']} (early stop; restarts included).",
         "",
         "## Timing",
         "",

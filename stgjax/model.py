@@ -8,6 +8,10 @@ Geometric's heterogeneous GATConv with ``edge_dim=1``) encodes G_k; actor
 embeddings are sum-pooled (eq. 12), concatenated with the ego and flattened
 virtual-node embeddings (eq. 13), decoded by an MLP to 2 N_V logits (eq. 14),
 turned into two softmaxes (eq. 15) and inner products with V_s, V_d (eq. 16).
+Each softmax's logits are first centred and scaled to a fixed root-mean-square
+(``ModelConfig.logit_norm``): Adam moves every weight by about its step size,
+so raw logits grow by tens per step, the softmax saturates on one node and its
+gradient vanishes; normalised logits keep the softmax's sharpness bounded.
 
 Two attention kernels compute the same function on the same parameters:
 ``"dense"`` exploits the fixed block layout of ``graph.layout`` (masked dense

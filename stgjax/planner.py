@@ -2,10 +2,12 @@
 
 ``rollout`` unrolls the network over the horizon with ``lax.scan`` (behavioural
 layer -> virtual nodes -> graph -> network -> next state); the loss is U_total
-(eq. 21) of that rollout. ``plan`` optimises the network's weights for one
-scenario with K optax steps inside one jit-compiled function and returns the
-best feasible iterate. ``plan_batch`` runs the same function for a batch,
-split over all local devices with ``shard_map``.
+(eq. 21) of that rollout, plus a comfort term (``PlannerConfig.comfort``).
+``plan`` optimises the network's weights for one scenario with up to K optax
+steps inside one jit-compiled function (a ``while_loop`` that stops once the
+objective has converged) and returns the best feasible iterate. ``plan_batch``
+runs the same function for a batch, split over all local devices with
+``shard_map``.
 
 "Online" means there is no training set: each scenario's weights start from the
 same initialisation (the key) and are fitted to that scenario's own rollout.
@@ -27,7 +29,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from stgjax import behavior, graph, metrics, potentials
 from stgjax.model import STGNet
-from stgjax.types import Plan, PlannerConfig, Scenario
+from stgjax.types import FSPS, Plan, PlannerConfig, Scenario
 
 
 @flax.struct.dataclass
@@ -37,8 +39,9 @@ class Rollout:
     Attributes:
       positions: (N+1, 2) [m]; u_o, u_v: (N,) per-step potentials;
       jerk: (N, 2) [m/s^3]; attention: (N, A); u_total: () eq. (21);
-      loss: () the optimised objective, U_total plus the comfort term
-      ``cfg.comfort`` * sum_k |J_k|^2.
+      loss: () the optimised objective: U_total, plus the comfort term
+      ``cfg.comfort`` * sum_k |J_k|^2, plus in FSPS ``cfg.path_weight`` *
+      sum_k d_k^2 (the offset from the path to follow).
     """
 
     positions: jax.Array
@@ -122,7 +125,9 @@ def rollout(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Rollout:
     _, (ys, u_o, u_v, jerk, attention) = jax.lax.scan(step, state0, xs)
     positions = jnp.concatenate([scenario.ego[None, :2], ys])
     u_total = jnp.sum(u_o + u_v)
-    loss = u_total + cfg.comfort * jnp.sum(jerk**2)
+    # FSPS follows a path: its lateral offset from the path costs path_weight d^2
+    off_path = jnp.where(scenario.task == FSPS, jnp.sum(ys[:, 1] ** 2), 0.0)
+    loss = u_total + cfg.comfort * jnp.sum(jerk**2) + cfg.path_weight * off_path
     return Rollout(positions, u_o, u_v, jerk, attention, u_total, loss)
 
 

@@ -183,11 +183,18 @@ class PlannerConfig:
       virtual_nodes: ``"kinematic"`` (default: windows that respect the speed,
         acceleration and road limits by construction) or ``"paper"`` (eqs.
         (5)-(10) read literally).
-      jerk_max: comfort jerk bound of the kinematic windows [m/s^3], doubled
-        while an actor is inside the safety gap; None for no bound.
+      jerk_max: a hard comfort jerk bound on the kinematic windows [m/s^3],
+        doubled while an actor is inside the safety gap; None (default) for no
+        bound: a bound that keeps plans comfortable also forbids a lane change or
+        a firm brake within the horizon, so the comfort term is used instead
+        (measured in ``benchmarks/RESULTS.md``).
       comfort: weight of the comfort term added to U_total in the planner's
         objective, ``comfort * sum_k |J_k|^2`` [s^6/m^2] (the jerk J by finite
         differences from the initial acceleration); 0 for the paper's loss alone.
+      path_weight: in FSPS (follow a path), weight of the lateral offset from
+        the path added to the objective, ``path_weight * sum_k d_k^2`` [1/m^2]:
+        without it U_lat pushes the ego to the edge of its lane, away from the
+        actors in the next lanes. DTT has no path to follow and ignores it.
       model, potential, optimiser, tolerance: nested settings.
     """
 
@@ -196,6 +203,7 @@ class PlannerConfig:
     virtual_nodes: str = "kinematic"
     jerk_max: float | None = None
     comfort: float = 1e-3
+    path_weight: float = 0.5
     model: ModelConfig = ModelConfig()
     potential: PotentialConfig = PotentialConfig()
     optimiser: OptimiserConfig = OptimiserConfig()
@@ -206,6 +214,7 @@ class PlannerConfig:
         if not (np.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"PlannerConfig.dt={self.dt} must be a positive time step in s")
         _positive(self, "comfort", minimum=0.0)
+        _positive(self, "path_weight", minimum=0.0)
         if self.jerk_max is not None and not (np.isfinite(self.jerk_max) and self.jerk_max > 0):
             raise ValueError(f"PlannerConfig.jerk_max={self.jerk_max} must be > 0 m/s^3 or None")
         if self.virtual_nodes not in ("kinematic", "paper"):

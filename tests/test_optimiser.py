@@ -168,3 +168,31 @@ def test_non_finite_trajectories_are_infeasible():
     m = stgjax.evaluate(nan, sc, stgjax.PlannerConfig())
     assert not bool(m.feasible)
     assert not bool(metrics.is_feasible(nan, sc, stgjax.PlannerConfig()))
+
+
+def test_fsps_objective_adds_the_offset_from_the_path():
+    sc = traffic_scenario(6, task="FSPS")
+    cfg = SMALL.replace(comfort=0.01, path_weight=0.5)
+    params, _ = planner.init(sc, cfg, jax.random.key(3))
+    shifted, _ = planner._shift(sc)
+    out = planner.rollout(params, shifted, cfg)
+    _, _, jerk = metrics.kinematics(out.positions, shifted, cfg.dt)
+    want = (
+        float(out.u_total)
+        + 0.01 * np.sum(np.asarray(jerk[1:]) ** 2)
+        + 0.5 * np.sum(np.asarray(out.positions[1:, 1]) ** 2)
+    )
+    np.testing.assert_allclose(out.loss, want, rtol=1e-3)
+    # DTT has no path to follow: the same weights, no offset term
+    dtt = planner.rollout(params, shifted.replace(task=jnp.int32(DTT)), cfg)
+    _, _, jerk = metrics.kinematics(dtt.positions, shifted, cfg.dt)
+    comfort = 0.01 * np.sum(np.asarray(jerk[1:]) ** 2)
+    np.testing.assert_allclose(dtt.loss, float(dtt.u_total) + comfort, rtol=1e-3)
+
+
+def test_fsps_plan_returns_to_the_path():
+    # an empty road, the ego 1 m left of the path it must follow
+    sc = stgjax.make_scenario([0.0, 1.0, 15.0, 0.0], task="FSPS")
+    p = stgjax.plan(sc, SMALL)
+    assert bool(p.feasible)
+    assert abs(float(p.positions[-1, 1])) < 0.3
