@@ -324,7 +324,7 @@ def run(args: argparse.Namespace) -> dict:
             "mfp_wall_s": mfp_wall,
             "mfp_first_call_s": mfp_first,
             "mfp_candidates_per_s": float(np.sum(np.asarray(mfp_plans.n_candidates)) / mfp_wall),
-            "stg_restarted": int(np.sum(np.asarray(plans.attempts) > 1)),
+            "stg_restarted": int(np.sum(np.asarray(plans.attempts) > cfg.optimiser.starts)),
             "stg_steps_mean": float(np.mean(np.asarray(plans.steps))),
             "stg_steps_max": int(np.max(np.asarray(plans.steps))),
             "phases_s": phases,

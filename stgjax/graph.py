@@ -46,7 +46,8 @@ def longitudinal_window(
     """Reachable speed window of the next step, ``"kinematic"`` mode.
 
     [max(s_dot_min, s_dot - a_dec dt), min(s_dot_max, v_gap, s_dot + a_acc dt)]
-    (``v_gap``: the safety-gap rule of ``behavior.routine1``); when that is
+    (``v_gap``: the safety-gap rule of ``behavior.routine1``, which yields to
+    s_dot_min when a rear actor forces a higher speed); when that is
     empty the acceleration bound is kept and the speed moves as far towards
     the window as it allows (a single speed).
 
@@ -58,7 +59,9 @@ def longitudinal_window(
       (lo, hi) [m/s], lo <= hi.
     """
     w_lo, w_hi = speed_window(c, task)
-    w_hi = jnp.minimum(w_hi, c.v_gap)
+    # the safety-gap speed caps the window but, as Routine 1's lines 19-20 do for
+    # a lead and a rear both inside the gap, never below the speed floor
+    w_hi = jnp.maximum(jnp.minimum(w_hi, c.v_gap), jnp.minimum(w_lo, w_hi))
     r_lo = s_dot - c.s_ddot_dec_max * dt
     r_hi = s_dot + c.s_ddot_acc_max * dt
     lo, hi = jnp.maximum(w_lo, r_lo), jnp.minimum(w_hi, r_hi)

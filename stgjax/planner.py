@@ -247,11 +247,12 @@ def _optimise(params: Any, opt_state: Any, scenario: Scenario, cfg: PlannerConfi
 
 
 def _plan_one(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> Plan:
-    """Optimises from the weights of ``fold_in(key, 0)``; while no iterate is
-    feasible, restarts from ``fold_in(key, r)``, r = 1..restarts, keeping the
-    best plan (feasible first, then the lower loss). Restart 1 starts from the
-    neutral plan (``_neutral``: the middle of every window, lane- and
-    speed-keeping), the others from random weights.
+    """Optimises from ``starts`` initialisations, and while no iterate is
+    feasible from more, up to ``1 + restarts`` in all, keeping the best plan
+    (feasible first, then the lower objective). Attempt 0 starts from the
+    weights of ``fold_in(key, 0)``, attempt 1 from the neutral plan
+    (``_neutral``: the middle of every window, lane- and speed-keeping), the
+    others from ``fold_in(key, r)``.
 
     One loop holds the single copy of the optimisation (compile time); under
     ``lax.map`` a restart costs only the scenarios that need it.
@@ -263,14 +264,15 @@ def _plan_one(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> Plan:
 
     def needed(carry):
         r, plan = carry
-        return (r == 0) | ((~plan.feasible) & (r <= cfg.optimiser.restarts))
+        o = cfg.optimiser
+        return (r < o.starts) | ((~plan.feasible) & (r <= max(o.restarts, o.starts - 1)))
 
     def again(carry):
         r, plan = carry
         new = attempt(r)
         b = better(new.feasible, new.objective, plan.feasible, plan.objective)
         kept = jax.tree.map(lambda a, c: jnp.where(b, a, c), new, plan)
-        return r + 1, kept.replace(steps=plan.steps + new.steps)
+        return r + 1, kept.replace(steps=plan.steps + new.steps, attempts=r + 1)
 
     shapes = jax.eval_shape(attempt, jnp.int32(0))
     empty = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)

@@ -134,6 +134,10 @@ class OptimiserConfig:
       clip_norm: global gradient-norm clip applied before Adam.
       restarts: when no iterate is feasible, re-initialise the weights (from
         ``fold_in(key, r)``) and optimise again, at most this many times.
+      starts: initialisations always optimised, the best plan kept: the
+        random weights of the key and (from 2) the neutral plan. One start
+        leaves the plan to the luck of the key (median high-density U_total
+        125-141 over four keys on the tuning scenarios).
       patience, tol: early stop: an attempt ends once its best objective
         (feasible first) has fallen by less than ``tol`` (relative) over
         ``patience`` consecutive steps; ``patience >= iters`` never stops early.
@@ -143,6 +147,7 @@ class OptimiserConfig:
     learning_rate: float = 3e-3
     clip_norm: float = 10.0
     restarts: int = 2
+    starts: int = 2
     patience: int = 10
     tol: float = 1e-3
 
@@ -151,6 +156,8 @@ class OptimiserConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"OptimiserConfig.{name}={value!r} must be an int >= 1")
+        if isinstance(self.starts, bool) or not isinstance(self.starts, int) or self.starts < 1:
+            raise ValueError(f"OptimiserConfig.starts={self.starts!r} must be an int >= 1")
         if not isinstance(self.restarts, int) or self.restarts < 0:
             raise ValueError(f"OptimiserConfig.restarts={self.restarts} must be an int >= 0")
         _positive(self, "learning_rate")
@@ -453,7 +460,7 @@ class Plan:
       steps: () int32, optimiser steps taken, over all attempts.
       params: the network weights that produced the plan (for warm starts).
       opt_state: the optimiser state after the last step (for warm starts).
-      attempts: () int32, initialisations tried (1 + restarts used).
+      attempts: () int32, initialisations tried (``starts`` + restarts used).
     """
 
     positions: jax.Array

@@ -12,7 +12,7 @@ T = np.arange(N + 1) * DT
 # Small but complete: every test that plans shares this config, so it compiles once.
 SMALL = stgjax.PlannerConfig(
     model=stgjax.ModelConfig(n_virtual=5, width=16, heads=2, mlp_hidden=32),
-    optimiser=stgjax.OptimiserConfig(iters=15, learning_rate=1e-2),
+    optimiser=stgjax.OptimiserConfig(iters=15, learning_rate=1e-2, starts=1),
 )
 
 

@@ -111,6 +111,20 @@ def test_early_stop_ends_a_converged_attempt():
     assert int(p.best_iter) <= steps
 
 
+def test_two_starts_keep_the_better_of_the_random_and_the_neutral_plan():
+    sc = SCENARIOS[1]
+    two = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, starts=2, restarts=0))
+    one = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, restarts=0))
+    best, random = stgjax.plan(sc, two), stgjax.plan(sc, one)
+    assert int(best.attempts) == 2 and int(random.attempts) == 1
+    assert int(best.steps) > int(random.steps)  # both attempts' steps counted
+    # the neutral attempt alone: the same function with the neutral weights
+    params, opt_state = planner._init(sc, two, jax.random.fold_in(jax.random.key(0), 1), True)
+    neutral = stgjax.replan(sc, two, params, opt_state)
+    want = min(float(random.objective), float(neutral.objective))
+    np.testing.assert_allclose(float(best.objective), want, rtol=1e-3)
+
+
 def test_objective_is_u_total_plus_the_comfort_term():
     sc = traffic_scenario(5)
     cfg = SMALL.replace(comfort=0.01)
@@ -196,3 +210,19 @@ def test_fsps_plan_returns_to_the_path():
     p = stgjax.plan(sc, SMALL)
     assert bool(p.feasible)
     assert abs(float(p.positions[-1, 1])) < 0.3
+
+
+def test_gap_speed_yields_to_a_faster_rear_and_the_window_is_continuous():
+    # lead 10.5 m ahead at 12 m/s (v_gap = 12 + sqrt(2 * 2 * 0.5) = 13.414), rear
+    # inside the gap at 15 m/s: Routine 1's speed floor 15 wins over the gap cap
+    # (as its lines 19-20 for a lead and a rear both inside), and the window does
+    # not jump as the speed crosses v_gap
+    c = behavior.routine1(10.5, 5.0, 12.0, 15.0, LIM, jnp.int32(DTT))
+    np.testing.assert_allclose(float(c.v_gap), 12 + np.sqrt(2.0), rtol=1e-6)
+    windows = [
+        [float(x) for x in stgjax.graph.longitudinal_window(v, c, jnp.int32(DTT), 0.1)]
+        for v in (float(c.v_gap) - 1e-3, float(c.v_gap) + 1e-3)
+    ]
+    np.testing.assert_allclose(windows[0], windows[1], atol=2e-3)
+    # from 13.4 m/s the ego speeds up towards the floor at the doubled rate 4 m/s^2
+    np.testing.assert_allclose(windows[0], [13.4136 + 0.4] * 2, atol=1e-3)
