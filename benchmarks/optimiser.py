@@ -9,13 +9,15 @@ discomfort and distance of the feasible plans, the optimiser steps used
 (early stop), the median step of the returned iterate, and seconds per plan
 (steady state, the batch split over 2 host devices unless XLA_FLAGS says
 otherwise). ``--study iters`` varies K with early stopping off; ``comfort``
-compares the comfort choices (the comfort term's weight, hard jerk bounds).
+compares the comfort choices (the comfort term's weight, hard jerk bounds);
+``starts`` one start against two.
 Prints a Markdown table per study.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -136,6 +138,13 @@ def main(argv: list[str] | None = None) -> int:
     ] + [
         (f"comfort 0, jerk bound {j:g} m/s³", base.replace(comfort=0.0, jerk_max=j))
         for j in (1.0, 2.0, 3.0)
+    ]
+    studies["starts"] = [
+        (
+            "one start (the key's weights)",
+            base.replace(optimiser=dataclasses.replace(base.optimiser, starts=1)),
+        ),
+        ("two starts (default: and the neutral plan)", base),
     ]
     for name in args.study.split(","):
         print(f"### {name}\n\n{HEADER}\n|{'---|' * 10}")

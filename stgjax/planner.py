@@ -161,7 +161,9 @@ def _init(
     return params, optimiser(cfg).init(params)
 
 
-def better(feasible: jax.Array, loss: jax.Array, than_feasible: jax.Array, than_loss: jax.Array):
+def better(
+    feasible: jax.Array, loss: jax.Array, than_feasible: jax.Array, than_loss: jax.Array
+) -> jax.Array:
     """() bool: feasibility first, then the lower loss (NaN never wins)."""
     return (feasible & ~than_feasible) | ((feasible == than_feasible) & (loss < than_loss))
 

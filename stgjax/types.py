@@ -137,7 +137,7 @@ class OptimiserConfig:
       starts: initialisations always optimised, the best plan kept: the
         random weights of the key and (from 2) the neutral plan. One start
         leaves the plan to the luck of the key (median high-density U_total
-        125-141 over four keys on the tuning scenarios).
+        125-141 over four keys on 30 SUMO scenarios of seed 7).
       patience, tol: early stop: an attempt ends once its best objective
         (feasible first) has fallen by less than ``tol`` (relative) over
         ``patience`` consecutive steps; ``patience >= iters`` never stops early.
