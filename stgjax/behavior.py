@@ -31,7 +31,7 @@ class Constraints:
       v_gap: the fastest speed that keeps the ego out of the lead's safety gap
         [m/s]: braking at a_max_long from it still stops the closing-in before
         the gap shrinks to s_safe (``v_lead`` once inside it, as line 9; large
-        without a lead). Not in the paper: our safety-gap rule (DESIGN.md).
+        without a lead). Not in the paper: our safety-gap rule (README, "Our choices").
     """
 
     s_ddot_dec_max: jax.Array
