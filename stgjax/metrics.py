@@ -3,13 +3,14 @@
 The same functions score STG, MFP and the SUMO SL2015 trajectory, so the
 planners are compared on identical terms.
 
-Feasibility: no collision (the ego's and a valid actor's rectangles, centred
-on their positions, overlap in (s, d) at some k >= 1) and every step k -> k+1
-kinematically allowed: the speed in the reachable window of
-``graph.longitudinal_window`` (Routine 1's window intersected with its
-acceleration limits; a ride at the full allowed rate towards a window it
-cannot yet reach counts as allowed), |lateral acceleration| <= Routine 1's
-d_ddot_max and d within the road bounds, with ``PlannerConfig.tolerance``.
+Feasibility: finite positions, no collision (the ego's and a valid actor's
+rectangles, centred on their positions, overlap in (s, d) at some k >= 1) and
+every step k -> k+1 kinematically allowed: the speed in the reachable window
+of ``graph.longitudinal_window`` (Routine 1's window with the safety-gap speed
+``v_gap``, intersected with its acceleration limits; a ride at the full allowed
+rate towards a window it cannot yet reach counts as allowed), |lateral
+acceleration| <= Routine 1's d_ddot_max and d within the road bounds, with
+``PlannerConfig.tolerance``.
 """
 
 from __future__ import annotations
