@@ -403,6 +403,8 @@ def plan_batch(
     if mode not in ("map", "vmap"):
         raise ValueError(f"mode={mode!r}: use 'map' or 'vmap'")
     _check_scenario(scenarios, cfg, batched=True)
+    if scenarios.ego.shape[0] == 0:
+        raise ValueError("plan_batch got an empty batch (scenarios.ego.shape[0] == 0)")
     fn, args, finish = _prepare(scenarios, cfg, key, devices, mode)
     return finish(fn(*args))
 

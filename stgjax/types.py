@@ -12,6 +12,7 @@ input raises ``ValueError`` naming the field and what to do about it.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -154,9 +155,13 @@ class OptimiserConfig:
     def __post_init__(self):
         for name in ("iters", "patience"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
                 raise ValueError(f"OptimiserConfig.{name}={value!r} must be an int >= 1")
-        if isinstance(self.starts, bool) or not isinstance(self.starts, int) or self.starts < 1:
+        if (
+            isinstance(self.starts, bool)
+            or not isinstance(self.starts, numbers.Integral)
+            or self.starts < 1
+        ):
             raise ValueError(f"OptimiserConfig.starts={self.starts!r} must be an int >= 1")
         if not isinstance(self.restarts, int) or self.restarts < 0:
             raise ValueError(f"OptimiserConfig.restarts={self.restarts} must be an int >= 0")
@@ -178,6 +183,10 @@ class Tolerance:
     speed: float = 1e-2
     accel: float = 5e-2
     road: float = 1e-2
+
+    def __post_init__(self):
+        for name in ("speed", "accel", "road"):
+            _positive(self, name, minimum=0.0)  # NaN would switch a check off
 
 
 @dataclasses.dataclass(frozen=True)
@@ -217,7 +226,19 @@ class PlannerConfig:
     tolerance: Tolerance = Tolerance()
 
     def __post_init__(self):
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, numbers.Integral):
+            raise ValueError(f"PlannerConfig.horizon={self.horizon!r} must be an int (steps)")
         _positive(self, "horizon")
+        for name, kind in (
+            ("model", ModelConfig),
+            ("potential", PotentialConfig),
+            ("optimiser", OptimiserConfig),
+            ("tolerance", Tolerance),
+        ):
+            if not isinstance(getattr(self, name), kind):
+                raise TypeError(
+                    f"PlannerConfig.{name}={getattr(self, name)!r} must be a stgjax.{kind.__name__}"
+                )
         if not (np.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"PlannerConfig.dt={self.dt} must be a positive time step in s")
         _positive(self, "comfort", minimum=0.0)

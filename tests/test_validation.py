@@ -1,5 +1,6 @@
 """Bad input raises ValueError naming the field, on the host."""
 
+import jax
 import numpy as np
 import pytest
 from conftest import constant_speed_actors
@@ -61,11 +62,30 @@ def test_limits_reject(kw, field):
         (lambda: stgjax.ModelConfig(n_virtual=1), "n_virtual"),
         (lambda: stgjax.PotentialConfig(c2=0.5), "c2"),
         (lambda: stgjax.OptimiserConfig(iters=0), "iters"),
+        (lambda: stgjax.OptimiserConfig(iters=2.5), "iters"),
+        (lambda: stgjax.OptimiserConfig(starts=0), "starts"),
+        (lambda: stgjax.OptimiserConfig(patience=0), "patience"),
+        (lambda: stgjax.PlannerConfig(horizon=2.5), "horizon"),
+        (lambda: stgjax.PlannerConfig(comfort=-1.0), "comfort"),
+        (lambda: stgjax.ModelConfig(logit_norm=0.0), "logit_norm"),
+        (lambda: stgjax.Tolerance(road=float("nan")), "road"),
+        (lambda: stgjax.Tolerance(speed=-0.1), "speed"),
     ],
 )
 def test_configs_reject(make_cfg, field):
     with pytest.raises(ValueError, match=field):
         make_cfg()
+
+
+def test_config_fields_of_the_wrong_type_are_named():
+    with pytest.raises(TypeError, match="PlannerConfig.model"):
+        stgjax.PlannerConfig(model="x")
+
+
+def test_empty_batch_is_rejected_before_any_work():
+    empty = jax.tree.map(lambda x: x[:0], stgjax.stack([make()]))
+    with pytest.raises(ValueError, match="empty batch"):
+        stgjax.plan_batch(empty, stgjax.PlannerConfig())
 
 
 def test_plan_rejects_mismatched_horizon_and_batches():
