@@ -168,6 +168,11 @@ def better(
     return (feasible & ~than_feasible) | ((feasible == than_feasible) & (loss < than_loss))
 
 
+def _pick(take_new: jax.Array, new: Any, old: Any) -> Any:
+    """``new`` where ``take_new`` else ``old``, leaf by leaf (same pytree structure)."""
+    return jax.tree.map(lambda a, c: jnp.where(take_new, a, c), new, old)
+
+
 @flax.struct.dataclass
 class _Best:
     """The best iterate so far of one optimisation."""
@@ -198,8 +203,7 @@ def _optimise(params: Any, opt_state: Any, scenario: Scenario, cfg: PlannerConfi
         return out.loss, _Best(p, out.positions, out.attention, out.loss, out.u_total, feasible, it)
 
     def keep(new: _Best, old: _Best) -> _Best:
-        b = better(new.feasible, new.loss, old.feasible, old.loss)
-        return jax.tree.map(lambda a, c: jnp.where(b, a, c), new, old)
+        return _pick(better(new.feasible, new.loss, old.feasible, old.loss), new, old)
 
     def running(carry):
         it, _, _, _, _, anchor, since = carry
@@ -212,9 +216,7 @@ def _optimise(params: Any, opt_state: Any, scenario: Scenario, cfg: PlannerConfi
         # converged: the best (feasible) loss moved less than tol in `patience` steps
         moved = best.feasible != anchor[1]
         moved |= best.loss < anchor[0] - o.tol * jnp.abs(anchor[0])
-        anchor = jax.tree.map(
-            lambda a, b: jnp.where(moved, a, b), (best.loss, best.feasible), anchor
-        )
+        anchor = _pick(moved, (best.loss, best.feasible), anchor)
         since = jnp.where(moved, 0, since + 1)
         updates, s = tx.update(grads, s, p)
         history = history.at[it].set(loss)
@@ -272,8 +274,7 @@ def _plan_one(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> Plan:
     def again(carry):
         r, plan = carry
         new = attempt(r)
-        b = better(new.feasible, new.objective, plan.feasible, plan.objective)
-        kept = jax.tree.map(lambda a, c: jnp.where(b, a, c), new, plan)
+        kept = _pick(better(new.feasible, new.objective, plan.feasible, plan.objective), new, plan)
         return r + 1, kept.replace(steps=plan.steps + new.steps, attempts=r + 1)
 
     shapes = jax.eval_shape(attempt, jnp.int32(0))
