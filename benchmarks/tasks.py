@@ -1,15 +1,18 @@
 """The merging and exit tasks (paper §IV-A) driven in closed loop.
 
-    python benchmarks/tasks.py [--execute 5] [--replan-iters 5] [--out benchmarks/figures]
+    python benchmarks/tasks.py [--execute 5] [--replan-iters 5] [--out results/tasks]
 
-Prints, per task, the replans (how many fell back to a plan from scratch),
-their feasibility, the warm-replan latency, the speeds and the smallest
-bumper-to-bumper gap to an actor in the ego's lane; draws each run.
+Prints the README's table: per task the replans (how many fell back to a plan
+from scratch), their feasibility, collisions, the speeds, the smallest
+bumper-to-bumper gap to an actor in the ego's lane, the offset from the path
+and the warm-replan latency; draws each run into ``--out`` (the README's
+figures in ``benchmarks/figures`` are written only when asked for by name).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -49,6 +52,7 @@ def run(name: str, task, cfg, execute: int, replan_iters: int, out: Path) -> dic
         warm_ms_median=float(np.median(ms[~cold])) if (~cold).any() else float("nan"),
         cold_ms_median=float(np.median(ms[cold])),
         speed_kmh=(round(float(speed.min()), 1), round(float(speed.max()), 1)),
+        start_kmh=round(float(speed[0]), 1),
         final_kmh=round(float(speed[-1]), 1),
         min_gap_m=round(float(gap.min()), 2),
         # offset from the path (the target lane's centre line at the end)
@@ -66,17 +70,46 @@ def run(name: str, task, cfg, execute: int, replan_iters: int, out: Path) -> dic
     return row
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+HEADER = (
+    "| task | replans (from scratch) | feasible | collision | speed [km/h] "
+    "| min gap in lane [m] | offset from the path, last 5 s | warm replan |\n"
+    "|---|---|---|---|---|---|---|---|"
+)
+
+
+def markdown_row(row: dict, v_rec_kmh: float) -> str:
+    """One line of the README's task table."""
+    start = f"{row['start_kmh']:.0f} → {row['final_kmh']:.0f}"
+    return (
+        f"| {row['task']} (v_rec {v_rec_kmh:.0f} km/h) | {row['replans']} ({row['cold']}) "
+        f"| {row['feasible']} | {'yes' if row['collision'] else 'no'} | {start} "
+        f"| {row['min_gap_m']:.1f} | <= {row['max_abs_d_last_5s_m']:.2f} m, "
+        f"{abs(row['final_d_m']):.2f} m at the end | {row['warm_ms_median']:.0f} ms |"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     ap.add_argument("--execute", type=int, default=5, help="steps executed per replan")
     ap.add_argument("--replan-iters", type=int, default=5, help="optimiser steps per warm replan")
-    ap.add_argument("--out", type=Path, default=Path("benchmarks/figures"))
-    args = ap.parse_args()
+    ap.add_argument("--out", type=Path, default=Path("results/tasks"), help="figures folder")
+    args = ap.parse_args(argv)
+    for flag, value in (("--execute", args.execute), ("--replan-iters", args.replan_iters)):
+        if value <= 0:
+            ap.error(f"{flag} {value}: must be a positive number of steps")
+    os.environ.setdefault("MPLBACKEND", "Agg")
     cfg = stgjax.PlannerConfig()
-    print(f"devices: {jax.devices()}")
+    print(f"devices: {jax.device_count()} x {jax.devices()[0].device_kind}\n\n{HEADER}")
     for name, make in (("merge", stgjax.scenarios.merge), ("exit", stgjax.scenarios.exit_ramp)):
-        print(run(name, make(), cfg, args.execute, args.replan_iters, args.out))
+        task = make()
+        row = run(name, task, cfg, args.execute, args.replan_iters, args.out)
+        print(markdown_row(row, float(task.limits.v_rec) * 3.6), flush=True)
+    print(f"\nfigures: {args.out}/merge.png, {args.out}/exit.png")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

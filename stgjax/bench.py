@@ -164,14 +164,23 @@ def run(args: argparse.Namespace) -> dict:
     )
 
     phases: dict[str, float] = {}
-    tick = time.perf_counter()
+    start_t = tick = time.perf_counter()
 
-    def phase(name):
+    def phase(name, then=None):
+        """Closes phase ``name`` and announces the next one, with the elapsed time."""
         nonlocal tick
         now = time.perf_counter()
         phases[name] = now - tick
         tick = now
+        if then and jax.process_index() == 0:
+            print(f"[{now - start_t:6.1f} s] {then}", flush=True)
 
+    if jax.process_index() == 0:
+        print(
+            f"[{0.0:6.1f} s] scenarios: {args.n_per_density} per density, seed {args.seed} "
+            f"(cache {scenarios.cache_dir(args.cache)}; SUMO simulates what is missing)",
+            flush=True,
+        )
     batches = {
         d: scenarios.traffic(d, args.n_per_density, seed=args.seed, cache_path=args.cache)
         for d in args.densities
@@ -180,7 +189,7 @@ def run(args: argparse.Namespace) -> dict:
         lambda *x: np.concatenate(x), *[b.replace(meta=()) for b in batches.values()]
     )
     n = all_sc.ego.shape[0]
-    phase("scenarios")
+    phase("scenarios", f"STG: compiling the planner for {n} scenarios")
     key = jax.random.key(args.seed)
 
     # STG: one jit-compiled call over the whole batch, compile timed apart (AOT);
@@ -192,10 +201,12 @@ def run(args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     compiled = fn.lower(*fn_args).compile()
     compile_s = time.perf_counter() - t0
+    if jax.process_index() == 0:
+        print(f"[{time.perf_counter() - start_t:6.1f} s] STG: planning {n} scenarios", flush=True)
     t0 = time.perf_counter()
     plans = jax.block_until_ready(finish(compiled(*fn_args)))
     stg_wall = time.perf_counter() - t0
-    phase("stg_batch")
+    phase("stg_batch", "STG: batch-1 and warm-replan latency")
 
     one = stgjax.index(all_sc, 0)
     jax.block_until_ready(stgjax.plan(one, cfg, key))
@@ -204,13 +215,13 @@ def run(args: argparse.Namespace) -> dict:
     first = stgjax.plan(one, cfg, key)
     jax.block_until_ready(stgjax.replan(one, few, first.params, first.opt_state))
     replan = _timeit(lambda: stgjax.replan(one, few, first.params, first.opt_state), 10)
-    phase("stg_latency")
+    phase("stg_latency", "MFP: planning every scenario")
 
     t0 = time.perf_counter()
     mfp_plans = jax.block_until_ready(mfp.frenet_plan_batch(all_sc, cfg))
     mfp_first = time.perf_counter() - t0
     mfp_wall = _timeit(lambda: mfp.frenet_plan_batch(all_sc, cfg), 2)
-    phase("mfp")
+    phase("mfp", "scoring STG, MFP and SL2015")
 
     per_all = {
         "STG": _metrics_table(plans.positions, all_sc, cfg),
@@ -218,7 +229,7 @@ def run(args: argparse.Namespace) -> dict:
         "SL2015": _metrics_table(all_sc.sl2015, all_sc, cfg),
     }
     per_all["MFP"]["feasible"] &= np.asarray(mfp_plans.found)
-    phase("metrics")
+    phase("metrics", None if args.no_figures else f"drawing the figures into {args.out}")
 
     results, per_scenario, failures = {}, {}, []
     out = Path(args.out)
@@ -394,26 +405,41 @@ def markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _unwritable(folder: Path) -> str | None:
+    """Why files cannot be written into ``folder`` (created if missing), or None."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as err:
+        return err.strerror or type(err).__name__
+    return None
+
+
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
-        prog="python -m stgjax.bench", description=__doc__.split("\n")[0]
+        prog="python -m stgjax.bench",
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    parser.add_argument("--n-per-density", type=int, default=100)
+    parser.add_argument("--n-per-density", type=int, default=100, help="scenarios per density")
     parser.add_argument(
-        "--iters", type=int, default=None, help="optimiser steps K (default: config)"
+        "--iters", type=int, default=None, help="optimiser steps K (None: PlannerConfig's 30)"
     )
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--densities", default="low,medium,high")
+    parser.add_argument("--seed", type=int, default=0, help="scenario and planner seed")
+    parser.add_argument("--densities", default="low,medium,high", help="comma list")
     parser.add_argument("--virtual-nodes", choices=("kinematic", "paper"), default="kinematic")
     parser.add_argument(
-        "--devices", type=int, default=None, help="local devices (default: all; 2 on a CPU)"
+        "--devices", type=int, default=None, help="local devices (None: all; 2 on a CPU)"
     )
-    parser.add_argument("--replan-iters", type=int, default=5)
+    parser.add_argument("--replan-iters", type=int, default=5, help="steps of the warm replan")
     parser.add_argument("--quick", action="store_true", help="a small run for smoke tests")
     parser.add_argument("--json", default=None, help="write the results as JSON here")
     parser.add_argument("--out", default="results", help="report and figures folder")
-    parser.add_argument("--cache", default=None, help="scenario cache folder")
-    parser.add_argument("--no-figures", action="store_true")
+    parser.add_argument(
+        "--cache", default=None, help="scenario cache (None: $STGJAX_CACHE or ~/.cache/stgjax)"
+    )
+    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     dist = parser.add_argument_group(
         "jax.distributed", "one process per host; every process runs the same command"
     )
@@ -435,6 +461,20 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--n-per-density must be positive")
     if args.iters is not None and args.iters <= 0:
         parser.error("--iters must be positive")
+    if args.replan_iters <= 0:
+        parser.error(f"--replan-iters {args.replan_iters}: must be a positive number of steps")
+    if args.devices is not None and args.devices <= 0:
+        parser.error(f"--devices {args.devices}: must be positive (or leave it out for all)")
+    if args.num_processes is not None and args.num_processes <= 0:
+        parser.error(f"--num-processes {args.num_processes}: must be positive")
+    folders = [("--out", Path(args.out))]
+    if args.json:
+        folders.append(("--json", Path(args.json).parent))
+    for flag, folder in folders:
+        if problem := _unwritable(folder):
+            parser.error(f"{flag}: cannot write to {folder} ({problem}); pass a writable path")
+    if args.json and Path(args.json).is_dir():
+        parser.error(f"--json {args.json} is a folder; pass a file name such as bench.json")
     given = [a is not None for a in (args.coordinator, args.num_processes, args.process_id)]
     if any(given) and not all(given):
         parser.error("--coordinator, --num-processes and --process-id go together")
@@ -448,6 +488,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
+    os.environ.setdefault("MPLBACKEND", "Agg")  # figures go to files; no display needed
     _set_devices(args.devices)
     _init_distributed(args)
     t0 = time.perf_counter()
@@ -461,9 +502,19 @@ def main(argv: list[str] | None = None) -> int:
     _atomic_write(out / "report.md", markdown(report))
     text = json.dumps(report, indent=1, default=lambda x: None)
     _atomic_write(out / "bench.json", text)
+    written = [out / "report.md", out / "bench.json"]
     if args.json:
         _atomic_write(Path(args.json), text)
-    print(f"wrote {out / 'report.md'}" + (f" and {args.json}" if args.json else ""))
+        written.append(Path(args.json))
+    t = report["timing"]
+    print(f"wrote {', '.join(map(str, written))}")
+    if not args.no_figures:
+        print(f"figures: {out}/boxplots.png, {out}/example_<density>.png")
+    print(
+        f"total {t['total_s']:.0f} s; STG plans restarted beyond its "
+        f"{report['config']['planner']['optimiser']['starts']} starts: {t['stg_restarted']}; "
+        f"STG failures: {len(report['stg_failures'])}"
+    )
     return 0
 
 

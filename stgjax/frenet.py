@@ -57,6 +57,10 @@ class ReferencePath:
             raise ValueError(f"reference_path must be (P, 2) vertices, got shape {xy.shape}")
         if not np.all(np.isfinite(xy)):
             raise ValueError("reference_path contains NaN or inf")
+        if xy.shape[0] < 2:
+            raise ValueError(
+                f"reference_path has {xy.shape[0]} vertices; it needs at least two distinct ones"
+            )
         keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6])
         xy = xy[keep]
         p = xy.shape[0]

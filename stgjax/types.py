@@ -420,6 +420,11 @@ class Scenario:
             raise ValueError(
                 f"Scenario.actors has {a} slots; the padding budget must be >= {MIN_MAX_ACTORS}"
             )
+        if np.asarray(self.actor_valid).dtype != np.bool_:
+            raise TypeError(
+                f"Scenario.actor_valid has dtype {np.asarray(self.actor_valid).dtype}; it is a "
+                "mask and must be bool (e.g. np.isfinite(x) or an explicit .astype(bool))"
+            )
         valid = np.asarray(self.actor_valid, bool)
         for name in (
             "ego",
@@ -448,6 +453,21 @@ class Scenario:
             raise ValueError("Scenario.lane_width must be > 0 m")
         if np.any(np.asarray(self.d_lower) > np.asarray(self.d_upper)):
             raise ValueError("Scenario.d_lower exceeds d_upper: the road is narrower than the ego")
+        ego = np.asarray(self.ego)
+        if np.any(ego[..., 2] < 0):
+            raise ValueError(
+                f"Scenario.ego speed s_dot={ego[..., 2].min():.3g} m/s is negative: the planner "
+                "drives forwards along the reference path; reverse the path or give speed >= 0"
+            )
+        half_width = np.asarray(self.ego_size)[..., 1] / 2
+        off = (ego[..., 1] < np.asarray(self.d_lower) - half_width) | (
+            ego[..., 1] > np.asarray(self.d_upper) + half_width
+        )
+        if np.any(off):
+            raise ValueError(
+                f"Scenario.ego d={ego[..., 1][off].ravel()[0]:.3g} m puts the ego's centre off "
+                "the road (outside its lanes); start it on a lane or widen lane_centers"
+            )
         lim = jax.tree.map(np.asarray, self.limits)
         if np.any(lim.v_min > lim.v_max):
             raise ValueError("Scenario.limits.v_min exceeds limits.v_max: swap them")
@@ -611,7 +631,12 @@ def make_scenario(
         )
     if actor_valid is None:
         actor_valid = np.ones((n1, n), bool)
-    actor_valid = np.asarray(actor_valid, bool)
+    actor_valid = np.asarray(actor_valid)
+    if actor_valid.dtype != np.bool_:
+        raise TypeError(
+            f"actor_valid has dtype {actor_valid.dtype}; it is a mask and must be bool "
+            "(e.g. np.isfinite(x) or an explicit .astype(bool))"
+        )
     if actor_valid.shape != (n1, n):
         raise ValueError(f"actor_valid has shape {actor_valid.shape}, expected {(n1, n)}")
     if actor_speed is None:
@@ -694,6 +719,15 @@ def stack(scenarios: Sequence[Scenario], meta: Mapping[str, Any] | None = None) 
     if not scenarios:
         raise ValueError("stack needs at least one scenario")
     stripped = [s.replace(meta=()) for s in scenarios]
+    first = jax.tree_util.tree_flatten_with_path(stripped[0])[0]
+    for i, other in enumerate(stripped[1:], 1):
+        for (path, a), b in zip(first, jax.tree.leaves(other), strict=True):
+            if np.shape(a) != np.shape(b):
+                raise ValueError(
+                    f"stack: scenario {i} has Scenario{jax.tree_util.keystr(path)} of shape "
+                    f"{np.shape(b)}, scenario 0 {np.shape(a)}; build them with the same "
+                    "horizon, max_actors, max_lanes and reference-path max_points"
+                )
     batch = jax.tree.map(lambda *xs: jnp.stack(xs), *stripped)
     items = tuple(s.meta for s in scenarios)
     return batch.replace(meta=tuple(sorted((meta or {}).items())) + (("items", items),))

@@ -1,6 +1,8 @@
 """Matplotlib figures: metric box plots and scenarios drawn in Cartesian coordinates.
 
-Figures are written atomically (a temporary file, then a rename).
+Figures are written atomically (a temporary file, then a rename). The module
+leaves matplotlib's backend alone, so figures show in notebooks and with
+``plt.show()``; the command-line tools pick a non-interactive one for themselves.
 """
 
 from __future__ import annotations
@@ -10,15 +12,12 @@ import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Polygon
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Polygon  # noqa: E402
-
-from stgjax import frenet  # noqa: E402
-from stgjax.types import Scenario  # noqa: E402
+from stgjax import frenet
+from stgjax.types import Scenario
 
 COLORS = {"STG": "tab:blue", "MFP": "tab:orange", "SL2015": "tab:green"}
 LATERAL_STRETCH = 3.0  # a 200 m stretch of a 10 m road is unreadable at true scale

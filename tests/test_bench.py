@@ -30,6 +30,7 @@ def quick(tmp_path_factory):
     return json.loads((tmp / "b.json").read_text()), out.stdout, tmp
 
 
+@pytest.mark.slow
 def test_quick_json_matches_the_schema(quick):
     report, stdout, tmp = quick
     assert set(report) >= {"machine", "config", "results", "timing", "per_scenario"}
@@ -54,8 +55,14 @@ def test_quick_json_matches_the_schema(quick):
         for planner in ("STG", "MFP", "SL2015"):
             assert f"| {density} | {planner} |" in stdout
     assert (tmp / "out" / "report.md").exists() and (tmp / "out" / "boxplots.png").exists()
+    # progress by phase with the elapsed time, and where everything went
+    for phase in ("scenarios:", "STG: compiling", "STG: planning", "MFP:", "drawing the figures"):
+        assert f"s] {phase}" in stdout, phase
+    assert str(tmp / "out" / "bench.json") in stdout and str(tmp / "b.json") in stdout
+    assert "figures: " in stdout and "total " in stdout and "restarted" in stdout
 
 
+@pytest.mark.slow
 def test_summary_is_recomputed_from_per_scenario_metrics(quick):
     report = quick[0]
     for density, per in report["per_scenario"].items():
@@ -99,6 +106,7 @@ SHARD_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_two_forced_host_devices_give_the_same_plans():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     script = SHARD_SCRIPT.format(tests=str(Path(__file__).parent))
@@ -125,6 +133,7 @@ DIST_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_two_jax_distributed_processes_give_the_same_plans(tmp_path):
     # two processes of 2 forced host devices each: the 5 scenarios are split over
     # all 4 devices, and both processes receive all 5 plans

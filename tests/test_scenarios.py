@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -12,6 +13,8 @@ import pytest
 import stgjax
 from stgjax import frenet, scenarios
 from stgjax.scenarios import networks, simulate
+
+pytestmark = pytest.mark.slow  # real SUMO runs
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +54,10 @@ def test_shapes_masks_and_contract(medium):
     assert len(items) == n and dict(items[0])["density"] == "medium"
 
 
-def test_seed_reproducibility(cache, medium):
-    again = scenarios.traffic("medium", 6, seed=3, cache_path=cache, cache=False, progress=False)
+def test_seed_reproducibility(cache, medium, tmp_path):
+    nowhere = tmp_path / "no-cache"
+    again = scenarios.traffic("medium", 6, seed=3, cache_path=nowhere, cache=False, progress=False)
+    assert not nowhere.exists()  # cache=False writes nothing, not even the network
     for a, b in zip(jax.tree.leaves(medium), jax.tree.leaves(again), strict=True):
         np.testing.assert_array_equal(a, b)
     other = scenarios.traffic("medium", 6, seed=4, cache_path=cache, progress=False)
@@ -218,3 +223,75 @@ def test_unreadable_and_routeless_nets(tmp_path):
     )
     with pytest.raises(ValueError, match="no drivable"):
         scenarios.traffic("low", 1, net_file=short, cache_path=tmp_path)
+
+
+def test_network_digest_is_stable_across_rebuilds(tmp_path):
+    a, b = networks.highway(tmp_path / "a"), networks.highway(tmp_path / "b")
+    assert a.read_bytes() != b.read_bytes()  # netconvert's timestamp and temporary paths
+    assert networks.digest(a) == networks.digest(b)
+    other = networks.highway(tmp_path / "c", lanes=2)
+    assert networks.digest(other) != networks.digest(a)
+
+
+def test_corrupt_cached_network_is_rebuilt(tmp_path):
+    net = networks.highway(tmp_path)
+    want = networks.digest(net)
+    data = net.read_bytes()
+    net.write_bytes(data[: len(data) // 3])  # an interrupted copy
+    assert not networks.readable(net)
+    again = networks.highway(tmp_path)
+    assert again == net and networks.readable(net) and networks.digest(net) == want
+
+
+def _generate(cache, *extra, **kw):
+    cmd = [sys.executable, "-m", "stgjax.scenarios", "generate", "--density", "low", "--n", "1"]
+    return subprocess.Popen(
+        [*cmd, "--cache", str(cache), "--workers", "1", *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw,
+    )  # fmt: skip
+
+
+def test_concurrent_generate_leaves_one_set_of_chunks(tmp_path):
+    procs = [_generate(tmp_path) for _ in range(2)]
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err[-2000:]
+    chunks = sorted((tmp_path / "traffic").glob("*.npz"))
+    assert len(chunks) == 1, chunks
+    assert len(list((tmp_path / "networks").glob("*.net.xml"))) == 1
+    assert not list(tmp_path.rglob("*.part"))
+    assert scenarios.inspect(tmp_path)["low"]["n"] == 25  # one SUMO run's chunk, counted once
+
+
+def _children_running(parent: int, name: str) -> list[int]:
+    found = []
+    for status in Path("/proc").glob("[0-9]*/status"):
+        try:
+            fields = dict(
+                line.split(":\t", 1) for line in status.read_text().splitlines() if ":\t" in line
+            )
+            cmdline = (status.parent / "cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if int(fields.get("PPid", "0")) == parent and name in cmdline:
+            found.append(int(status.parent.name))
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads the process table from /proc")
+def test_sigterm_ends_the_sumo_children_and_removes_the_temporary_folder(tmp_path):
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    proc = _generate(tmp_path / "cache", env=dict(os.environ, TMPDIR=str(tmp)))
+    deadline = time.monotonic() + 300
+    children: list[int] = []
+    while not children and time.monotonic() < deadline and proc.poll() is None:
+        children = _children_running(proc.pid, "simulate.py")
+        time.sleep(0.1)
+    assert children, "no SUMO run started"
+    proc.terminate()
+    proc.communicate(timeout=60)
+    assert proc.returncode != 0
+    time.sleep(1.0)
+    assert not [c for c in children if Path(f"/proc/{c}").exists()]
+    assert not list(tmp.iterdir())  # the run's temporary folder is gone

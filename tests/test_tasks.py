@@ -11,6 +11,8 @@ import stgjax
 from stgjax import frenet, metrics
 from stgjax.scenarios import networks, tasks
 
+pytestmark = pytest.mark.slow  # end to end: SUMO, the bench, closed loop
+
 KMH = 1 / 3.6
 
 

@@ -1,5 +1,9 @@
 """Bad input raises ValueError naming the field, on the host."""
 
+import os
+import subprocess
+import sys
+
 import jax
 import numpy as np
 import pytest
@@ -30,6 +34,10 @@ def make(**kw):
         (dict(task="merge"), "task"),
         (dict(max_actors=10), "max_actors"),
         (dict(actors=np.zeros((51, 25, 2)), actor_speed=np.zeros((51, 25))), "max_actors"),
+        (dict(ego=[0.0, 0.0, -1.0, 0.0]), "speed"),
+        (dict(ego=[0.0, 6.5, 20.0, 0.0]), "off the road"),  # lanes -3.2..3.2, 1.6 m each side
+        (dict(reference_path=np.zeros((0, 2))), "reference_path"),
+        (dict(reference_path=np.zeros((1, 2))), "reference_path"),
     ],
 )
 def test_make_scenario_rejects(kw, field):
@@ -97,3 +105,101 @@ def test_plan_rejects_mismatched_horizon_and_batches():
     with pytest.raises(ValueError, match="v_min"):
         bad = sc.replace(limits=sc.limits.replace(v_min=sc.limits.v_max + 1))
         stgjax.plan(bad)
+
+
+def test_ego_at_the_road_edge_is_accepted():
+    # centre 4.7 m: its body overhangs the 4.8 m edge, its centre is on the road
+    assert float(make(ego=[0.0, 4.7, 20.0, 0.0]).ego[1]) == pytest.approx(4.7)
+
+
+def test_actor_valid_must_be_a_bool_mask():
+    with pytest.raises(TypeError, match="actor_valid.*bool"):
+        make(actor_valid=np.ones(SPEED.shape))  # floats
+    sc = make()
+    with pytest.raises(TypeError, match="actor_valid"):
+        sc.replace(actor_valid=sc.actor_valid.astype(np.float32)).validate()
+
+
+def test_stack_of_mixed_paddings_names_the_field_and_the_fix():
+    with pytest.raises(ValueError, match=r"Scenario.actors.*max_actors"):
+        stgjax.stack([make(), make(max_actors=30)])
+
+
+def test_traffic_rejects_bad_workers_before_sumo(tmp_path):
+    for workers in (-1, 0, 2.5):
+        with pytest.raises(ValueError, match="workers"):
+            stgjax.scenarios.traffic("low", 1, cache_path=tmp_path, workers=workers)
+    assert not any(tmp_path.iterdir())  # nothing was simulated or built
+
+
+def _cli(*args, env=None):
+    return subprocess.run(
+        [sys.executable, *args], capture_output=True, text=True, env=env, timeout=300
+    )
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--replan-iters", "0"], "--replan-iters"),
+        (["--devices", "-1"], "--devices"),
+        (["--iters", "0"], "--iters"),
+        (["--densities", "low,rush"], "rush"),
+    ],
+)
+def test_bench_arguments_are_checked_before_any_work(tmp_path, args, match):
+    out = _cli(
+        "-m", "stgjax.bench", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path), *args
+    )
+    assert out.returncode == 2 and match in out.stderr, out.stderr
+    assert not (tmp_path / "cache").exists()  # no SUMO run, no network built
+
+
+def test_bench_unwritable_out_fails_before_any_work(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    for flag in ("--out", "--json"):
+        target = blocker / "sub" if flag == "--out" else blocker / "sub" / "b.json"
+        out = _cli(
+            "-m", "stgjax.bench", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path),
+            flag, str(target),
+        )  # fmt: skip
+        assert out.returncode == 2 and flag in out.stderr and "writable" in out.stderr
+    assert not (tmp_path / "cache").exists()
+
+
+def test_generate_arguments_are_checked_before_any_work(tmp_path):
+    base = ["-m", "stgjax.scenarios", "generate", "--cache", str(tmp_path)]
+    out = _cli(*base, "--workers", "-1")
+    assert out.returncode == 2 and "--workers" in out.stderr
+    out = _cli(*base, "--density", "low,rush")
+    assert out.returncode == 2 and "rush" in out.stderr
+    assert not any(tmp_path.iterdir())
+
+
+def test_help_shows_defaults():
+    out = _cli("-m", "stgjax.bench", "--help")
+    assert "default: 100" in out.stdout and "default: results" in out.stdout
+    out = _cli("-m", "stgjax.scenarios", "generate", "--help")
+    assert "default: all" in out.stdout
+
+
+def test_inspect_reports_corrupt_files_and_counts_nothing_from_them(tmp_path):
+    (tmp_path / "traffic").mkdir()
+    (tmp_path / "tasks").mkdir()
+    (tmp_path / "traffic" / "low-s0-c0-0123.npz").write_bytes(b"garbage")
+    np.savez(tmp_path / "traffic" / "high-s0-c0-4567.npz", ego=np.zeros((3, 4)))  # no checksum
+    (tmp_path / "tasks" / "merge-89ab.npz").write_bytes(b"PK\x03\x04 truncated")
+    report = stgjax.scenarios.inspect(tmp_path)
+    assert report["low"]["n"] == 0 and report["high"]["n"] == 0
+    assert report["tasks"]["merge"] == 0
+    assert len(report["corrupt"]) == 3
+    out = _cli("-m", "stgjax.scenarios", "inspect", "--cache", str(tmp_path))
+    assert out.returncode == 0 and "corrupt" in out.stdout and "merge-89ab.npz" in out.stdout
+
+
+def test_viz_leaves_the_matplotlib_backend_alone():
+    env = dict(os.environ, MPLBACKEND="svg")
+    code = "import stgjax.viz, matplotlib; print(matplotlib.get_backend())"
+    out = _cli("-c", code, env=env)
+    assert out.returncode == 0 and out.stdout.strip() == "svg", out.stdout + out.stderr

@@ -15,15 +15,18 @@ file is regenerated.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
 import json
 import os
 import pickle
+import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -32,7 +35,7 @@ import numpy as np
 
 from stgjax.scenarios import networks, simulate
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3  # 3: networks keyed by their content without netconvert's header
 CHUNK = 25  # scenarios per SUMO run
 DENSITIES = {  # actors around the ego over the horizon, and the flow that yields them
     "low": (1, 5, 1200.0),
@@ -50,8 +53,38 @@ def cache_dir(path: str | Path | None = None) -> Path:
     return Path(env) if env else Path.home() / ".cache" / "stgjax"
 
 
-def _file_digest(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+@contextlib.contextmanager
+def _network_folder(root: Path, cache: bool):
+    """Where networks are built: the cache folder, or with ``cache=False`` a
+    temporary folder that lives as long as the block."""
+    if cache:
+        yield root
+    else:
+        with tempfile.TemporaryDirectory(prefix="stgjax-net-") as tmp:
+            yield Path(tmp)
+
+
+@contextlib.contextmanager
+def _terminate_as_exit():
+    """Turns SIGTERM into ``SystemExit`` inside the block (main thread, default
+    handler only), so that ``finally`` clauses end SUMO child processes and
+    remove temporary folders as they do on Ctrl-C."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous is not signal.SIG_DFL:
+        yield
+        return
+
+    def handler(signum, frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 @functools.lru_cache(maxsize=8)
@@ -88,20 +121,25 @@ def _checksum(arrays: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def _load_chunk(path: Path, key: str) -> dict[str, np.ndarray] | None:
-    """The chunk's arrays, or None when missing, stale, truncated or corrupt."""
-    if not path.exists():
-        return None
+def _read_chunk(path: Path) -> dict[str, np.ndarray] | None:
+    """A cache file's arrays, or None when it is missing, truncated or corrupt
+    (unreadable, or its checksum does not match); the version is not checked."""
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-        if str(arrays["key"]) != key or int(arrays["version"]) != CACHE_VERSION:
-            return None
         if str(arrays["checksum"]) != _checksum(arrays):
             return None
         return arrays
-    except Exception:  # truncated zip, bad header, missing field: regenerate
+    except Exception:  # missing file, truncated zip, bad header, missing field
         return None
+
+
+def _load_chunk(path: Path, key: str) -> dict[str, np.ndarray] | None:
+    """The chunk's arrays, or None when missing, stale, truncated or corrupt."""
+    arrays = _read_chunk(path)
+    if arrays is None or str(arrays["key"]) != key or int(arrays["version"]) != CACHE_VERSION:
+        return None
+    return arrays
 
 
 # --------------------------------------------------------------------------- conversion
@@ -277,14 +315,27 @@ def traffic(
       RuntimeError: SUMO failed ``MAX_RETRIES`` times in a row (its message).
     """
     _check_density(density)
-    if not isinstance(n, int | np.integer) or n <= 0:
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n <= 0:
         raise ValueError(f"n={n} must be a positive number of scenarios")
+    if workers is not None and (
+        isinstance(workers, bool) or not isinstance(workers, int | np.integer) or workers < 1
+    ):
+        raise ValueError(
+            f"workers={workers} must be a positive number of SUMO processes "
+            "(or None: the number of CPUs, at most 4)"
+        )
     root = cache_dir(cache_path)
-    net = Path(net_file) if net_file is not None else networks.highway(root)
+    with _network_folder(root, cache) as net_root:
+        net = Path(net_file) if net_file is not None else networks.highway(net_root)
+        return _traffic(density, n, seed, net, root, cache, workers, progress, max_actors)
+
+
+def _traffic(density, n, seed, net, root, cache, workers, progress, max_actors):
+    """``traffic`` once its network exists."""
     route = tuple(networks.longest_route(net))
     lo, hi, flow = DENSITIES[density]
     params = dict(
-        version=CACHE_VERSION, density=density, seed=seed, net=_file_digest(net), route=route,
+        version=CACHE_VERSION, density=density, seed=seed, net=networks.digest(net), route=route,
         flow=flow, lo=lo, hi=hi, chunk=CHUNK, max_actors=max_actors, around=simulate.AROUND,
         sumo=networks.sumo_version(), per_window=simulate.PER_WINDOW,
         vtypes=hashlib.sha256(simulate.VTYPES.encode()).hexdigest()[:12],
@@ -341,60 +392,63 @@ def _generate(
             net, route, flow, lo, hi, CHUNK, _chunk_seed(seed, density, c), max_actors, sumo
         )
 
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, _terminate_as_exit():
         pending: dict[int, tuple[subprocess.Popen, Path]] = {}
-        while True:
-            while len(pending) < workers and got + len(pending) * CHUNK < missing:
-                c = next_chunk
-                next_chunk += 1
-                spec, out = Path(tmp) / f"{c}.json", Path(tmp) / f"{c}.pkl"
-                spec.write_text(json.dumps(dataclasses.asdict(job(c))))
-                proc = subprocess.Popen(
-                    [sys.executable, simulate.__file__, str(spec), str(out)],
-                    stdout=subprocess.DEVNULL, stderr=open(out.with_suffix(".err"), "w"),
-                    env=dict(os.environ, OMP_NUM_THREADS="1"),
-                )  # fmt: skip
-                pending[c] = (proc, out)
-            if not pending:
-                break
-            c, (proc, out) = _wait_any(pending)
-            del pending[c]
-            err_file = out.with_suffix(".err")
-            stderr = err_file.read_text() if err_file.exists() else ""
-            if proc.returncode != 0 or not out.exists():
-                failures.append(
-                    f"run {c} (SUMO seed {job(c).seed}, exit {proc.returncode}): "
-                    f"{stderr.strip()[-500:]}"
-                )
-                if len(failures) >= MAX_RETRIES:
-                    for p, _ in pending.values():
-                        p.kill()
-                    bar.close()
-                    raise RuntimeError(
-                        f"SUMO failed {len(failures)} times; the successful runs are cached. "
-                        + " | ".join(failures)
+        try:
+            while True:
+                while len(pending) < workers and got + len(pending) * CHUNK < missing:
+                    c = next_chunk
+                    next_chunk += 1
+                    spec, out = Path(tmp) / f"{c}.json", Path(tmp) / f"{c}.pkl"
+                    spec.write_text(json.dumps(dataclasses.asdict(job(c))))
+                    with open(out.with_suffix(".err"), "w") as err:
+                        proc = subprocess.Popen(
+                            [sys.executable, simulate.__file__, str(spec), str(out)],
+                            stdout=subprocess.DEVNULL, stderr=err,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"),
+                        )  # fmt: skip
+                    pending[c] = (proc, out)
+                if not pending:
+                    break
+                c, (proc, out) = _wait_any(pending)
+                del pending[c]
+                err_file = out.with_suffix(".err")
+                stderr = err_file.read_text() if err_file.exists() else ""
+                if proc.returncode != 0 or not out.exists():
+                    failures.append(
+                        f"run {c} (SUMO seed {job(c).seed}, exit {proc.returncode}): "
+                        f"{stderr.strip()[-500:]}"
                     )
-                continue
-            with open(out, "rb") as f:
-                raw = pickle.load(f)["scenarios"]
-            if not raw:
-                continue
-            arrays = _to_frenet_arrays(raw, net, max_actors)
-            metas = [
-                dict(density=density, seed=seed, chunk=c, ego_id=r["ego_id"], t0=r["t0"],
-                     actor_ids=",".join(r["actor_ids"]), net_file=net, sumo_seed=job(c).seed)
-                for r in raw
-            ]  # fmt: skip
-            arrays["meta"] = np.asarray(json.dumps(metas))
-            path, key = chunk_path(c)
-            arrays["key"], arrays["version"] = np.asarray(key), np.asarray(CACHE_VERSION)
-            arrays["checksum"] = np.asarray(_checksum(arrays))
-            if cache:
-                _atomic_savez(path, arrays)
-            results[c] = arrays
-            got += len(raw)
-            bar.update(min(len(raw), missing - bar.n))
-    bar.close()
+                    if len(failures) >= MAX_RETRIES:
+                        raise RuntimeError(
+                            f"SUMO failed {len(failures)} times; the successful runs are cached. "
+                            + " | ".join(failures)
+                        )
+                    continue
+                with open(out, "rb") as f:
+                    raw = pickle.load(f)["scenarios"]
+                if not raw:
+                    continue
+                arrays = _to_frenet_arrays(raw, net, max_actors)
+                metas = [
+                    dict(density=density, seed=seed, chunk=c, ego_id=r["ego_id"], t0=r["t0"],
+                         actor_ids=",".join(r["actor_ids"]), net_file=net, sumo_seed=job(c).seed)
+                    for r in raw
+                ]  # fmt: skip
+                arrays["meta"] = np.asarray(json.dumps(metas))
+                path, key = chunk_path(c)
+                arrays["key"], arrays["version"] = np.asarray(key), np.asarray(CACHE_VERSION)
+                arrays["checksum"] = np.asarray(_checksum(arrays))
+                if cache:
+                    _atomic_savez(path, arrays)
+                results[c] = arrays
+                got += len(raw)
+                bar.update(min(len(raw), missing - bar.n))
+        finally:  # an error, Ctrl-C or SIGTERM: no SUMO run outlives this call
+            for proc, _ in pending.values():
+                proc.kill()
+                proc.wait()
+            bar.close()
 
 
 def _wait_any(pending: dict) -> tuple[int, tuple]:
@@ -407,28 +461,44 @@ def _wait_any(pending: dict) -> tuple[int, tuple]:
 
 
 def inspect(cache_path: str | Path | None = None) -> dict[str, Any]:
-    """Per density in the cache: scenarios, actor-count histogram, ego speed
-    range; under ``"tasks"`` the number of cached recordings of each task."""
+    """Describes the cache.
+
+    Returns:
+      ``{"cache": folder, "tasks": {task: recordings}, "corrupt": [paths],
+      "stale": count, density: {"n", "seeds": {seed: n}, "histogram":
+      {actors: scenarios}, "ego_speed": (min, max) m/s or None}}``. Corrupt
+      (unreadable or truncated) files and stale ones (an older cache version)
+      are listed apart and counted nowhere else; each is regenerated on use.
+    """
     root = cache_dir(cache_path)
-    report: dict[str, Any] = {"cache": str(root)}
-    report["tasks"] = {
-        name: len(list((root / "tasks").glob(f"{name}-*.npz"))) for name in ("merge", "exit")
-    }
+    report: dict[str, Any] = {"cache": str(root), "tasks": {}, "corrupt": [], "stale": 0}
+
+    def readable(path: Path) -> dict[str, np.ndarray] | None:
+        arrays = _read_chunk(path)
+        if arrays is None:
+            report["corrupt"].append(str(path))
+        elif int(arrays["version"]) != CACHE_VERSION:
+            report["stale"] += 1
+            return None
+        return arrays
+
+    for name in ("merge", "exit"):
+        files = sorted((root / "tasks").glob(f"{name}-*.npz"))
+        report["tasks"][name] = sum(readable(p) is not None for p in files)
     for density in DENSITIES:
-        counts, speeds, n = [], [], 0
+        counts, speeds, seeds = [], [], {}
         for path in sorted((root / "traffic").glob(f"{density}-*.npz")):
-            try:
-                with np.load(path, allow_pickle=False) as z:
-                    if int(z["version"]) != CACHE_VERSION:
-                        continue  # stale: regenerated on next use
-                    valid, ego = z["actor_valid"], z["ego"]
-            except Exception:
+            arrays = readable(path)
+            if arrays is None:
                 continue
-            n += ego.shape[0]
-            counts += valid.any(axis=1).sum(axis=1).tolist()
+            ego = arrays["ego"]
+            seed = json.loads(str(arrays["meta"]))[0]["seed"]
+            seeds[seed] = seeds.get(seed, 0) + ego.shape[0]
+            counts += arrays["actor_valid"].any(axis=1).sum(axis=1).tolist()
             speeds += ego[:, 2].tolist()
         report[density] = dict(
-            n=n,
+            n=sum(seeds.values()),
+            seeds=dict(sorted(seeds.items())),
             histogram={
                 int(k): int(v) for k, v in zip(*np.unique(counts, return_counts=True), strict=True)
             },

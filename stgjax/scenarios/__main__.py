@@ -10,21 +10,38 @@ from stgjax import scenarios
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m stgjax.scenarios", description=__doc__)
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    parser = argparse.ArgumentParser(
+        prog="python -m stgjax.scenarios", description=__doc__, formatter_class=fmt
+    )
     sub = parser.add_subparsers(dest="command", required=True)
-    gen = sub.add_parser("generate", help="simulate driving-through-traffic scenarios")
-    gen.add_argument("--density", default="all", help="low, medium, high or all")
+    gen = sub.add_parser(
+        "generate", help="simulate driving-through-traffic scenarios", formatter_class=fmt
+    )
+    gen.add_argument("--density", default="all", help="comma list of low, medium, high; or all")
     gen.add_argument("--n", type=int, default=100, help="scenarios per density")
     gen.add_argument("--seed", type=int, default=0)
-    gen.add_argument("--net-file", default=None, help="a SUMO .net.xml (default: highway)")
-    gen.add_argument("--cache", default=None, help="cache folder")
-    gen.add_argument("--workers", type=int, default=None)
+    gen.add_argument("--net-file", default=None, help="a SUMO .net.xml (None: the highway)")
+    cache_help = "cache folder (None: $STGJAX_CACHE or ~/.cache/stgjax)"
+    gen.add_argument("--cache", default=None, help=cache_help)
+    gen.add_argument(
+        "--workers", type=int, default=None, help="SUMO processes (None: the CPUs, at most 4)"
+    )
     gen.add_argument("--tasks", action="store_true", help="also record the merge and exit tasks")
-    ins = sub.add_parser("inspect", help="describe the cached scenarios")
-    ins.add_argument("--cache", default=None, help="cache folder")
+    ins = sub.add_parser("inspect", help="describe the cached scenarios", formatter_class=fmt)
+    ins.add_argument("--cache", default=None, help=cache_help)
     args = parser.parse_args(argv)
     if args.command == "generate":
-        names = list(scenarios.DENSITIES) if args.density == "all" else [args.density]
+        names = [d.strip() for d in args.density.split(",") if d.strip()]
+        names = list(scenarios.DENSITIES) if names == ["all"] else names
+        for name in names:
+            if name not in scenarios.DENSITIES:
+                known = ", ".join(scenarios.DENSITIES)
+                gen.error(f"--density: unknown {name!r}; use {known} or all")
+        if args.n <= 0:
+            gen.error(f"--n {args.n}: must be a positive number of scenarios")
+        if args.workers is not None and args.workers <= 0:
+            gen.error(f"--workers {args.workers}: must be positive (or leave it out)")
         for name in names:
             try:
                 batch = scenarios.traffic(
@@ -32,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
                     workers=args.workers,
                 )  # fmt: skip
             except ValueError as err:
-                parser.error(str(err))
+                gen.error(str(err))
             print(f"{name}: {batch.ego.shape[0]} scenarios in {scenarios.cache_dir(args.cache)}")
         if args.tasks:
             for task in (scenarios.merge, scenarios.exit_ramp):
@@ -40,14 +57,25 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{dict(sc.meta)['task']}: {sc.actors.shape[0] - 1} steps recorded")
         return 0
     report = scenarios.inspect(args.cache)
-    print(f"cache: {report.pop('cache')}")
-    tasks = report.pop("tasks")
+    print(f"cache: {report['cache']}")
+    tasks = report["tasks"]
     print("tasks: " + ", ".join(f"{k} ({v} recording(s))" for k, v in tasks.items()))
-    for name, info in report.items():
+    for name in scenarios.DENSITIES:
+        info = report[name]
         speed = info["ego_speed"]
         speed_text = f"{speed[0]:.1f}-{speed[1]:.1f} m/s" if speed else "-"
+        seeds = ", ".join(f"seed {k}: {v}" for k, v in info["seeds"].items()) or "-"
         hist = " ".join(f"{k}:{v}" for k, v in info["histogram"].items()) or "-"
-        print(f"{name:7s} n={info['n']:4d}  ego speed {speed_text}  actors {hist}")
+        print(
+            f"{name:7s} n={info['n']:4d} ({seeds})  ego speed {speed_text}  "
+            f"scenarios by number of actors (actors:scenarios) {hist}"
+        )
+    if report["stale"]:
+        print(f"stale (older cache version, regenerated on use): {report['stale']} file(s)")
+    if report["corrupt"]:
+        print(f"corrupt (unreadable or truncated, regenerated on use): {len(report['corrupt'])}")
+        for path in report["corrupt"]:
+            print(f"  {path}")
     return 0
 
 

@@ -1,17 +1,21 @@
 """SUMO networks made at run time with the ``eclipse-sumo`` wheel's ``netconvert``.
 
 Plain-XML nodes and edges are written to a temporary folder, converted, and the
-``.net.xml`` moved atomically into the cache, keyed by its own content and the
-SUMO version, so a network is built once per machine.
+``.net.xml`` moved atomically into the cache, keyed by its inputs and the
+SUMO version, so a network is built once per machine (and again if the cached
+file is unreadable). ``digest`` identifies a network by its content without
+netconvert's volatile header, so rebuilding one keeps the scenario cache valid.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import re
 import subprocess
 import tempfile
 from pathlib import Path
+from xml.etree import ElementTree
 
 import sumo
 import sumolib
@@ -39,8 +43,8 @@ def sumo_version() -> str:
 def _build(name: str, nodes: str, edges: str, connections: str, cache_dir: Path) -> Path:
     key = hashlib.sha256((nodes + edges + connections + sumo_version()).encode()).hexdigest()[:12]
     out = cache_dir / "networks" / f"{name}-{key}.net.xml"
-    if out.exists():
-        return out
+    if out.exists() and readable(out):
+        return out  # a truncated or corrupt file is rebuilt
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -66,6 +70,22 @@ def _build(name: str, nodes: str, edges: str, connections: str, cache_dir: Path)
         os.chmod(partial, 0o644)  # mkstemp makes 0600 files
         os.replace(partial, out)
     return out
+
+
+def readable(net_file: Path) -> bool:
+    """Whether ``net_file`` parses as XML with a ``<net>`` root."""
+    try:
+        return ElementTree.parse(net_file).getroot().tag == "net"
+    except (ElementTree.ParseError, OSError):
+        return False
+
+
+def digest(net_file: str | Path) -> str:
+    """A digest of a network's content, stable across rebuilds: XML comments
+    (netconvert's header with its timestamp and temporary input paths) are
+    left out."""
+    text = Path(net_file).read_bytes()
+    return hashlib.sha256(re.sub(rb"<!--.*?-->", b"", text, flags=re.DOTALL)).hexdigest()[:16]
 
 
 def highway(cache_dir: Path, lanes: int = 3, length: float = HIGHWAY_LENGTH) -> Path:

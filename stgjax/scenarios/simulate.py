@@ -16,6 +16,8 @@ import os
 import pickle
 import sys
 import tempfile
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -361,9 +363,23 @@ def run_task(job: TaskJob) -> dict:
         return {"actors": {}, "ego": None, "error": f"{type(err).__name__}: {err}"}
 
 
+def _exit_with_parent(period: float = 0.5) -> None:
+    """Ends this process when the process that started it is gone (killed
+    without the chance to end its children), so no SUMO run is orphaned."""
+    parent = os.getppid()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(period)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def main(argv: list[str]) -> int:
     """``simulate.py JOB.json OUT.pkl``: run one job (a ``Job`` or a
     ``TaskJob``), write its result atomically."""
+    _exit_with_parent()
     spec = json.loads(Path(argv[0]).read_text())
     if "actors" in spec:
         result = run_task(TaskJob.from_dict(spec))

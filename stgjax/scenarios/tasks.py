@@ -174,23 +174,22 @@ def _simulate(job: simulate.TaskJob) -> dict:
             return pickle.load(f)
 
 
-def _record(task: Task, duration: float, cache: bool, cache_path) -> tuple[dict, Path]:
-    """The task's Cartesian recording (from the cache or SUMO) and its net."""
+def _record(task: Task, duration: float, cache: bool, root: Path, net: Path) -> dict:
+    """The task's Cartesian recording (from the cache or SUMO) on ``net``."""
     from stgjax import scenarios
 
-    root = scenarios.cache_dir(cache_path)
-    net = task.network(root)
     steps = int(round(duration / simulate.STEP))
     spec = dict(
         version=TASK_VERSION, task=dataclasses.asdict(dataclasses.replace(task, network=None)),
-        steps=steps, net=scenarios._file_digest(net), sumo=networks.sumo_version(),
+        steps=steps, net=networks.digest(net), sumo=networks.sumo_version(),
     )  # fmt: skip
     key = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:20]
     path = root / "tasks" / f"{task.name}-{key}.npz"
     arrays = scenarios._load_chunk(path, key) if cache else None
     if arrays is None:
         job = simulate.TaskJob(str(net), task.actors, task.ego, steps, networks.sumo_binary("sumo"))
-        result = _simulate(job)
+        with scenarios._terminate_as_exit():
+            result = _simulate(job)
         if result["error"]:
             raise RuntimeError(f"SUMO failed on the {task.name} task: {result['error']}")
         ids = [v.id for v in task.actors]
@@ -207,7 +206,7 @@ def _record(task: Task, duration: float, cache: bool, cache_path) -> tuple[dict,
         arrays["checksum"] = np.asarray(scenarios._checksum(arrays))
         if cache:
             scenarios._atomic_savez(path, arrays)
-    return arrays, net
+    return arrays
 
 
 def build(
@@ -236,8 +235,13 @@ def build(
         raise ValueError(
             f"duration={duration} s must exceed the 5 s horizon to drive the task in closed loop"
         )
-    arrays, net_file = _record(task, duration, cache, cache_path)
-    net = _net_with_internal(str(net_file))
+    from stgjax import scenarios
+
+    root = scenarios.cache_dir(cache_path)
+    with scenarios._network_folder(root, cache) as net_root:
+        net_file = task.network(net_root)
+        arrays = _record(task, duration, cache, root, net_file)
+        net = _net_with_internal(str(net_file))
     xy = lane_change_path(_lanes(net, task.before), _lanes(net, task.after), task.change)
     path = frenet.ReferencePath.from_polyline(xy, MAX_POINTS)
     to_frenet = jax.jit(frenet.to_frenet)
