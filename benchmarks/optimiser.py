@@ -52,13 +52,13 @@ def mfp_scores(batches, cfg):
 
 def row(label: str, cfg, batches, mfp, key) -> list[str]:
     import stgjax
-    from stgjax import planner, potentials
+    from stgjax import parallel, potentials
 
     cells, u_s, u_m, wins, wall, n = [], [], [], [], 0.0, 0
     extra = {"steps": [], "best": [], "feasible": 0}
     compiled = None
     for d, b in batches.items():
-        fn, args, finish = planner._prepare(b, cfg, key, None, "map")
+        fn, args, finish = parallel.prepare(b, cfg, key, None, "map")
         compiled = compiled or fn.lower(*args).compile()  # same shapes for every density
         t0 = time.perf_counter()
         plans = jax.block_until_ready(finish(compiled(*args)))
@@ -101,7 +101,10 @@ def main(argv: list[str] | None = None) -> int:
         jax.config.update("jax_num_cpu_devices", 2)
     import stgjax
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     ap.add_argument("--seed", type=int, default=100, help="tuning seed (not the bench's 0)")
     ap.add_argument("--n", type=int, default=30, help="scenarios per density")
     ap.add_argument("--study", default="iters,comfort")

@@ -51,11 +51,11 @@ def synthetic(n: int, seed: int = 0, n_actors: int | None = None, max_actors: in
 
 
 def measure(cfg, batch, devices) -> dict:
-    from stgjax import planner
+    from stgjax import parallel
 
     n = batch.ego.shape[0]
     n_dev = min(len(devices), n)
-    fn, args, _ = planner._prepare(batch, cfg, jax.random.key(0), len(devices), "map")
+    fn, args, _ = parallel.prepare(batch, cfg, jax.random.key(0), len(devices), "map")
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
@@ -74,7 +74,10 @@ ROW = "| {study} | {setting} | {n} | {devices} | {compile_s:.1f} | {wall_s:.2f} 
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     parser.add_argument("--batches", default="1,30,300")
     parser.add_argument("--iters", type=int, default=30)
     parser.add_argument("--study-batch", type=int, default=30, help="batch of the other studies")

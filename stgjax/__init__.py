@@ -8,25 +8,14 @@ Public API (re-exports only)::
     m = stgjax.evaluate(plan.positions, scenario, cfg)
 """
 
-from stgjax import baselines, frenet, potentials, scenarios
+from stgjax import baselines, closed_loop, frenet, parallel, planner, potentials, scenarios
+from stgjax.builders import index, make_scenario, stack
+from stgjax.closed_loop import drive
+from stgjax.config import ModelConfig, OptimiserConfig, PlannerConfig, PotentialConfig, Tolerance
 from stgjax.metrics import evaluate
-from stgjax.planner import drive, init, plan, plan_batch, replan, rollout
-from stgjax.types import (
-    DTT,
-    FSPS,
-    Limits,
-    Metrics,
-    ModelConfig,
-    OptimiserConfig,
-    Plan,
-    PlannerConfig,
-    PotentialConfig,
-    Scenario,
-    Tolerance,
-    index,
-    make_scenario,
-    stack,
-)
+from stgjax.parallel import plan_batch
+from stgjax.planner import init, plan, replan, rollout
+from stgjax.types import DTT, FSPS, Limits, Metrics, Plan, Scenario, Task
 
 __all__ = [
     "DTT",
@@ -39,16 +28,20 @@ __all__ = [
     "PlannerConfig",
     "PotentialConfig",
     "Scenario",
+    "Task",
     "Tolerance",
     "baselines",
+    "closed_loop",
     "drive",
     "evaluate",
     "frenet",
     "index",
     "init",
     "make_scenario",
+    "parallel",
     "plan",
     "plan_batch",
+    "planner",
     "potentials",
     "replan",
     "rollout",

@@ -27,6 +27,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from stgjax import atomic
+
 PAPER = {  # Table II: median discomfort [m/s^3], risk, distance [m]; success rate
     "low": {
         "STG": (0.52, 5.76, 108.24, 1.00),
@@ -114,15 +116,6 @@ def _timeit(fn, repeats: int) -> float:
     return float(np.median(times))
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".part")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
-    os.replace(tmp, path)
-
-
 def _fmt(x: Any, digits: int = 2) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
 
@@ -148,91 +141,135 @@ def table(results: dict) -> str:
     return "\n".join(lines)
 
 
-def run(args: argparse.Namespace) -> dict:
-    import stgjax
-    from stgjax import planner, scenarios, viz
-    from stgjax.baselines import frenet as mfp
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    """One benchmark run (the command line, checked by ``parse``)."""
 
-    cfg = stgjax.PlannerConfig(virtual_nodes=args.virtual_nodes)
-    if args.iters:
-        cfg = cfg.replace(iters=args.iters)
-    devices = jax.local_devices()[: args.devices] if args.devices else jax.local_devices()
-    distributed = jax.process_count() > 1
-    print(
-        f"devices: {len(devices)} x {devices[0].device_kind} ({jax.default_backend()})"
-        + (f", process {jax.process_index()} of {jax.process_count()}" if distributed else "")
-    )
+    n_per_density: int = 100
+    densities: tuple[str, ...] = ("low", "medium", "high")
+    seed: int = 0
+    iters: int | None = None  # None: PlannerConfig's K
+    virtual_nodes: str = "kinematic"
+    devices: int | None = None  # None: every local device
+    replan_iters: int = 5
+    out: str = "results"
+    cache: str | None = None
+    figures: bool = True
 
-    phases: dict[str, float] = {}
-    start_t = tick = time.perf_counter()
-
-    def phase(name, then=None):
-        """Closes phase ``name`` and announces the next one, with the elapsed time."""
-        nonlocal tick
-        now = time.perf_counter()
-        phases[name] = now - tick
-        tick = now
-        if then and jax.process_index() == 0:
-            print(f"[{now - start_t:6.1f} s] {then}", flush=True)
-
-    if jax.process_index() == 0:
-        print(
-            f"[{0.0:6.1f} s] scenarios: {args.n_per_density} per density, seed {args.seed} "
-            f"(cache {scenarios.cache_dir(args.cache)}; SUMO simulates what is missing)",
-            flush=True,
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> BenchConfig:
+        names = {f.name for f in dataclasses.fields(cls)} - {"figures", "densities"}
+        return cls(
+            **{k: getattr(args, k) for k in names},
+            densities=tuple(args.densities),
+            figures=not args.no_figures,
         )
+
+    def planner(self):
+        import stgjax
+
+        cfg = stgjax.PlannerConfig(virtual_nodes=self.virtual_nodes)
+        return cfg.replace(iters=self.iters) if self.iters else cfg
+
+
+class _Clock:
+    """Phase timings, and the phase announcements with the elapsed time."""
+
+    def __init__(self):
+        self.start = self.tick = time.perf_counter()
+        self.phases: dict[str, float] = {}
+
+    def say(self, text: str) -> None:
+        if jax.process_index() == 0:
+            print(f"[{time.perf_counter() - self.start:6.1f} s] {text}", flush=True)
+
+    def done(self, name: str, then: str | None = None) -> None:
+        now = time.perf_counter()
+        self.phases[name], self.tick = now - self.tick, now
+        if then:
+            self.say(then)
+
+
+def _load(bc: BenchConfig, clock: _Clock):
+    """The scenarios per density and all of them as one batch (no ``meta``)."""
+    from stgjax import scenarios
+
+    clock.say(
+        f"scenarios: {bc.n_per_density} per density, seed {bc.seed} "
+        f"(cache {scenarios.cache_dir(bc.cache)}; SUMO simulates what is missing)"
+    )
     batches = {
-        d: scenarios.traffic(d, args.n_per_density, seed=args.seed, cache_path=args.cache)
-        for d in args.densities
+        d: scenarios.traffic(d, bc.n_per_density, seed=bc.seed, cache_path=bc.cache)
+        for d in bc.densities
     }
     all_sc = jax.tree.map(
         lambda *x: np.concatenate(x), *[b.replace(meta=()) for b in batches.values()]
     )
-    n = all_sc.ego.shape[0]
-    phase("scenarios", f"STG: compiling the planner for {n} scenarios")
-    key = jax.random.key(args.seed)
+    return batches, all_sc
 
-    # STG: one jit-compiled call over the whole batch, compile timed apart (AOT);
-    # under jax.distributed the batch is split over every process's devices
-    fn, fn_args, finish = planner._prepare(
+
+def _plan_stg(all_sc, cfg, key, devices, clock: _Clock) -> tuple[Any, dict]:
+    """STG over the whole batch in one jit-compiled call, compile timed apart
+    (AOT); under jax.distributed split over every process's devices."""
+    from stgjax import parallel
+
+    distributed = jax.process_count() > 1
+    n = all_sc.ego.shape[0]
+    fn, fn_args, finish = parallel.prepare(
         all_sc, cfg, key, None if distributed else len(devices), "map"
     )
     n_dev = len(fn_args[0].ego.sharding.device_set) if distributed else min(len(devices), n)
     t0 = time.perf_counter()
     compiled = fn.lower(*fn_args).compile()
     compile_s = time.perf_counter() - t0
-    if jax.process_index() == 0:
-        print(f"[{time.perf_counter() - start_t:6.1f} s] STG: planning {n} scenarios", flush=True)
+    clock.say(f"STG: planning {n} scenarios")
     t0 = time.perf_counter()
     plans = jax.block_until_ready(finish(compiled(*fn_args)))
-    stg_wall = time.perf_counter() - t0
-    phase("stg_batch", "STG: batch-1 and warm-replan latency")
+    wall = time.perf_counter() - t0
+    timing = {
+        "compile_s": compile_s,
+        "stg_wall_s": wall,
+        "plans_per_s": n / wall,
+        "ms_per_optimiser_step": 1e3 * wall * n_dev / float(np.sum(plans.steps)),
+        "stg_restarted": int(np.sum(np.asarray(plans.attempts) > cfg.optimiser.starts)),
+        "stg_steps_mean": float(np.mean(np.asarray(plans.steps))),
+        "stg_steps_max": int(np.max(np.asarray(plans.steps))),
+    }
+    return plans, dict(timing, devices=n_dev)
+
+
+def _latency(all_sc, cfg, key, replan_iters: int) -> dict:
+    """Batch-1 plan and warm replan of scenario 0, median wall times."""
+    import stgjax
 
     one = stgjax.index(all_sc, 0)
     jax.block_until_ready(stgjax.plan(one, cfg, key))
     batch1 = _timeit(lambda: stgjax.plan(one, cfg, key), 3)
-    few = cfg.replace(iters=args.replan_iters)
+    few = cfg.replace(iters=replan_iters)
     first = stgjax.plan(one, cfg, key)
     jax.block_until_ready(stgjax.replan(one, few, first.params, first.opt_state))
     replan = _timeit(lambda: stgjax.replan(one, few, first.params, first.opt_state), 10)
-    phase("stg_latency", "MFP: planning every scenario")
+    return {"batch1_latency_ms": 1e3 * batch1, "replan_latency_ms": 1e3 * replan}
+
+
+def _plan_mfp(all_sc, cfg) -> tuple[Any, dict]:
+    """MFP over the whole batch (one vmapped call), first call and steady state."""
+    from stgjax.baselines import frenet as mfp
 
     t0 = time.perf_counter()
-    mfp_plans = jax.block_until_ready(mfp.frenet_plan_batch(all_sc, cfg))
-    mfp_first = time.perf_counter() - t0
-    mfp_wall = _timeit(lambda: mfp.frenet_plan_batch(all_sc, cfg), 2)
-    phase("mfp", "scoring STG, MFP and SL2015")
-
-    per_all = {
-        "STG": _metrics_table(plans.positions, all_sc, cfg),
-        "MFP": _metrics_table(mfp_plans.positions, all_sc, cfg),
-        "SL2015": _metrics_table(all_sc.sl2015, all_sc, cfg),
+    plans = jax.block_until_ready(mfp.frenet_plan_batch(all_sc, cfg))
+    first = time.perf_counter() - t0
+    wall = _timeit(lambda: mfp.frenet_plan_batch(all_sc, cfg), 2)
+    return plans, {
+        "mfp_wall_s": wall,
+        "mfp_first_call_s": first,
+        "mfp_candidates_per_s": float(np.sum(np.asarray(plans.n_candidates)) / wall),
     }
-    per_all["MFP"]["feasible"] &= np.asarray(mfp_plans.found)
-    phase("metrics", None if args.no_figures else f"drawing the figures into {args.out}")
 
+
+def _per_density(batches, per_all) -> tuple[dict, dict, list]:
+    """Table II per density, the per-scenario scores and STG's failures."""
     results, per_scenario, failures = {}, {}, []
-    out = Path(args.out)
     start = 0
     for density, b in batches.items():
         k = b.ego.shape[0]
@@ -255,55 +292,88 @@ def run(args: argparse.Namespace) -> dict:
             cause = "collision" if per_all["STG"]["collision"][start + i] else "kinematic limit"
             failures.append(dict(density=density, index=int(i), cause=cause))
         start += k
+    return results, per_scenario, failures
 
-    if not args.no_figures and jax.process_index() == 0:
-        values = {
-            d: {
-                p: {
-                    m: np.asarray(per_scenario[d][p][m])[
-                        np.asarray(per_scenario[d][p]["feasible"], bool)
-                    ]
-                    for m in METRICS
-                }
-                for p in PLANNERS
+
+def _figures(out: Path, batches, all_sc, plans, mfp_plans, per_scenario, failures) -> None:
+    """Box plots, one drawn scenario per density and every STG failure."""
+    import stgjax
+    from stgjax import viz
+
+    values = {
+        d: {
+            p: {
+                m: np.asarray(per_scenario[d][p][m])[
+                    np.asarray(per_scenario[d][p]["feasible"], bool)
+                ]
+                for m in METRICS
             }
-            for d in batches
+            for p in PLANNERS
         }
-        viz.save(viz.box_plots(values), out / "boxplots.png")
-        start = 0
-        for density, b in batches.items():
-            i = 0
-            viz.save(
-                viz.draw_scenario(
-                    stgjax.index(b, i),
-                    {
-                        "STG": plans.positions[start + i],
-                        "MFP": mfp_plans.positions[start + i],
-                        "SL2015": b.sl2015[i],
-                    },
-                    title=f"{density} density, scenario {i}",
-                ),  # fmt: skip
-                out / f"example_{density}.png",
-            )
-            start += b.ego.shape[0]
-        offsets = dict(
-            zip(batches, np.cumsum([0] + [b.ego.shape[0] for b in batches.values()]), strict=False)
+        for d in batches
+    }
+    viz.save(viz.box_plots(values), out / "boxplots.png")
+    offsets = dict(
+        zip(batches, np.cumsum([0] + [b.ego.shape[0] for b in batches.values()]), strict=False)
+    )
+    for density, b in batches.items():
+        j = offsets[density]
+        drawn = {"STG": plans.positions[j], "MFP": mfp_plans.positions[j], "SL2015": b.sl2015[0]}
+        title = f"{density} density, scenario 0"
+        viz.save(
+            viz.draw_scenario(stgjax.index(b, 0), drawn, title=title),
+            out / f"example_{density}.png",
         )
-        for f in failures:
-            j = offsets[f["density"]] + f["index"]
-            path = out / f"stg_failure_{f['density']}_{f['index']}.png"
-            viz.save(
-                viz.draw_scenario(
-                    stgjax.index(batches[f["density"]], f["index"]),
-                    {"STG": plans.positions[j], "SL2015": all_sc.sl2015[j]},
-                    title=f"STG failure ({f['cause']}): {f['density']} #{f['index']}",
-                ),
-                path,
-            )
-            f["figure"] = str(path)
+    for f in failures:
+        j = offsets[f["density"]] + f["index"]
+        path = out / f"stg_failure_{f['density']}_{f['index']}.png"
+        viz.save(
+            viz.draw_scenario(
+                stgjax.index(batches[f["density"]], f["index"]),
+                {"STG": plans.positions[j], "SL2015": all_sc.sl2015[j]},
+                title=f"STG failure ({f['cause']}): {f['density']} #{f['index']}",
+            ),
+            path,
+        )
+        f["figure"] = str(path)
 
-    phase("figures")
-    report = {
+
+def run(bc: BenchConfig | argparse.Namespace) -> dict:
+    """Runs the benchmark's phases and returns the report (see ``markdown``)."""
+    if isinstance(bc, argparse.Namespace):
+        bc = BenchConfig.from_args(bc)
+    cfg = bc.planner()
+    devices = jax.local_devices()[: bc.devices] if bc.devices else jax.local_devices()
+    distributed = jax.process_count() > 1
+    print(
+        f"devices: {len(devices)} x {devices[0].device_kind} ({jax.default_backend()})"
+        + (f", process {jax.process_index()} of {jax.process_count()}" if distributed else "")
+    )
+    clock = _Clock()
+    batches, all_sc = _load(bc, clock)
+    n = all_sc.ego.shape[0]
+    clock.done("scenarios", f"STG: compiling the planner for {n} scenarios")
+    key = jax.random.key(bc.seed)
+    plans, timing = _plan_stg(all_sc, cfg, key, devices, clock)
+    n_dev = timing.pop("devices")
+    clock.done("stg_batch", "STG: batch-1 and warm-replan latency")
+    timing.update(_latency(all_sc, cfg, key, bc.replan_iters))
+    clock.done("stg_latency", "MFP: planning every scenario")
+    mfp_plans, mfp_timing = _plan_mfp(all_sc, cfg)
+    timing.update(mfp_timing)
+    clock.done("mfp", "scoring STG, MFP and SL2015")
+    per_all = {
+        "STG": _metrics_table(plans.positions, all_sc, cfg),
+        "MFP": _metrics_table(mfp_plans.positions, all_sc, cfg),
+        "SL2015": _metrics_table(all_sc.sl2015, all_sc, cfg),
+    }
+    per_all["MFP"]["feasible"] &= np.asarray(mfp_plans.found)
+    results, per_scenario, failures = _per_density(batches, per_all)
+    clock.done("metrics", f"drawing the figures into {bc.out}" if bc.figures else None)
+    if bc.figures and jax.process_index() == 0:
+        _figures(Path(bc.out), batches, all_sc, plans, mfp_plans, per_scenario, failures)
+    clock.done("figures")
+    return {
         "machine": {
             "platform": platform.platform(),
             "processor": _cpu_name(),
@@ -316,35 +386,20 @@ def run(args: argparse.Namespace) -> dict:
             "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         },
         "config": {
-            "n_per_density": args.n_per_density,
-            "densities": list(args.densities),
-            "seed": args.seed,
+            "n_per_density": bc.n_per_density,
+            "densities": list(bc.densities),
+            "seed": bc.seed,
             "iters": cfg.optimiser.iters,
             "virtual_nodes": cfg.virtual_nodes,
-            "replan_iters": args.replan_iters,
+            "replan_iters": bc.replan_iters,
             "planner": _asdict(cfg),
         },
         "results": results,
-        "timing": {
-            "compile_s": compile_s,
-            "stg_wall_s": stg_wall,
-            "plans_per_s": n / stg_wall,
-            "ms_per_optimiser_step": 1e3 * stg_wall * n_dev / float(np.sum(plans.steps)),
-            "batch1_latency_ms": 1e3 * batch1,
-            "replan_latency_ms": 1e3 * replan,
-            "mfp_wall_s": mfp_wall,
-            "mfp_first_call_s": mfp_first,
-            "mfp_candidates_per_s": float(np.sum(np.asarray(mfp_plans.n_candidates)) / mfp_wall),
-            "stg_restarted": int(np.sum(np.asarray(plans.attempts) > cfg.optimiser.starts)),
-            "stg_steps_mean": float(np.mean(np.asarray(plans.steps))),
-            "stg_steps_max": int(np.max(np.asarray(plans.steps))),
-            "phases_s": phases,
-        },
+        "timing": dict(timing, phases_s=clock.phases),
         "paper": PAPER,
         "stg_failures": failures,
         "per_scenario": per_scenario,
     }
-    return report
 
 
 def _asdict(cfg) -> dict:
@@ -499,12 +554,12 @@ def main(argv: list[str] | None = None) -> int:
     print(table(report["results"]))
     print(markdown(report).split("## Timing", 1)[1])
     out = Path(args.out)
-    _atomic_write(out / "report.md", markdown(report))
-    text = json.dumps(report, indent=1, default=lambda x: None)
-    _atomic_write(out / "bench.json", text)
+    atomic.write_text(out / "report.md", markdown(report))
+    text = json.dumps(report, indent=1)  # a value JSON cannot hold raises, not a silent null
+    atomic.write_text(out / "bench.json", text)
     written = [out / "report.md", out / "bench.json"]
     if args.json:
-        _atomic_write(Path(args.json), text)
+        atomic.write_text(Path(args.json), text)
         written.append(Path(args.json))
     t = report["timing"]
     print(f"wrote {', '.join(map(str, written))}")

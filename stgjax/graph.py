@@ -22,7 +22,8 @@ import jraph
 import numpy as np
 
 from stgjax.behavior import Constraints, speed_window
-from stgjax.types import FSPS, PlannerConfig, Scenario
+from stgjax.config import PlannerConfig
+from stgjax.types import FSPS, Scenario
 
 REL_ACTOR_EGO, REL_EGO_ACTOR, REL_EGO_VS, REL_EGO_VD, REL_VS_VS, REL_VD_VD = range(6)
 N_RELATIONS = 6

@@ -19,7 +19,8 @@ import jax
 import jax.numpy as jnp
 
 from stgjax import behavior, graph, potentials
-from stgjax.types import Metrics, PlannerConfig, Scenario
+from stgjax.config import PlannerConfig
+from stgjax.types import Metrics, Scenario
 
 
 def kinematics(
@@ -105,6 +106,7 @@ def min_time_to_collision(positions: jax.Array, scenario: Scenario, dt: float) -
     return jnp.min(ttc)
 
 
+@jax.named_scope("evaluate")
 def evaluate(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> Metrics:
     """Scores one trajectory; jit- and vmap-compatible.
 

@@ -29,12 +29,14 @@ import jax.numpy as jnp
 import jraph
 
 from stgjax import graph as G
-from stgjax.types import ModelConfig
+from stgjax.config import ModelConfig
 
 LEAKY_SLOPE = 0.2
 
 
 def _masked_softmax(logits: jax.Array, mask: jax.Array, axis: int) -> jax.Array:
+    """Softmax over ``axis`` of the entries where ``mask``; 0 elsewhere (and
+    everywhere when no entry is valid)."""
     logits = jnp.where(mask, logits, jnp.finfo(logits.dtype).min)
     return jnp.where(mask, jax.nn.softmax(logits, axis=axis), 0.0)
 
@@ -87,7 +89,8 @@ class GATLayer(nn.Module):
         return fn(p, h, g, n_h, w, self.n_virtual)
 
 
-def _split(x, sizes):
+def _split(x: jax.Array, sizes: list[int]) -> list[jax.Array]:
+    """``x`` cut along its last axis into consecutive pieces of ``sizes``."""
     out, i = [], 0
     for size in sizes:
         out.append(x[..., i : i + size])
@@ -95,7 +98,27 @@ def _split(x, sizes):
     return out
 
 
-def _dense_kernel(p, h, g, n_h, w, n_v):
+def _dense_kernel(
+    params: dict, h: jax.Array, g: jraph.GraphsTuple, n_heads: int, width: int, n_virtual: int
+) -> tuple[jax.Array, jax.Array]:
+    """The layer on the fixed block layout: per relation block a masked dense
+    softmax, no gathers or scatters (the default; fastest on CPU).
+
+    Args:
+      params: the layer's weights by name (``GATLayer``): ``ego`` (D, H + 4W),
+        ``actor`` (D, 2W + H), ``vs`` / ``vd`` (D, 2W + 2H), ``bias`` (T, W),
+        ``c_edge`` (R, H) the edge-feature weight c of each relation.
+      h: (n, D) node embeddings in ``graph.layout`` order (ego, A actors,
+        N_V V_s, N_V V_d).
+      g: the step graph (its edge features, masks and, for the segment
+        kernel, senders / receivers / types).
+      n_heads: H; width: W (H divides W); n_virtual: N_V.
+
+    Returns:
+      (n, W) new embeddings before the activation, and (A, H) the actor ->
+      ego attention coefficients (0 on empty slots).
+    """
+    p, n_h, w, n_v = params, n_heads, width, n_virtual
     a = h.shape[0] - 1 - 2 * n_v
     f = w // n_h
     x_e, m_e = g.edges["x"][:, 0], g.edges["mask"]
@@ -148,8 +171,27 @@ def _dense_kernel(p, h, g, n_h, w, n_v):
     return out, alpha
 
 
-def _segment_kernel(p, h, g, n_h, w, n_v):
-    """The same layer over the edge list: gathers, segment softmax, segment sum."""
+def _segment_kernel(
+    params: dict, h: jax.Array, g: jraph.GraphsTuple, n_heads: int, width: int, n_virtual: int
+) -> tuple[jax.Array, jax.Array]:
+    """The same layer over the edge list: gathers, segment softmax per
+    (destination, relation), segment sum; works on any graph of these types.
+
+    Args:
+      params: the layer's weights by name (``GATLayer``): ``ego`` (D, H + 4W),
+        ``actor`` (D, 2W + H), ``vs`` / ``vd`` (D, 2W + 2H), ``bias`` (T, W),
+        ``c_edge`` (R, H) the edge-feature weight c of each relation.
+      h: (n, D) node embeddings in ``graph.layout`` order (ego, A actors,
+        N_V V_s, N_V V_d).
+      g: the step graph (its edge features, masks and, for the segment
+        kernel, senders / receivers / types).
+      n_heads: H; width: W (H divides W); n_virtual: N_V.
+
+    Returns:
+      (n, W) new embeddings before the activation, and (A, H) the actor ->
+      ego attention coefficients (0 on empty slots).
+    """
+    p, n_h, w, n_v = params, n_heads, width, n_virtual
     n = h.shape[0]
     a = n - 1 - 2 * n_v
     f = w // n_h

@@ -1,13 +1,13 @@
-"""The online STG planner: rollout, online optimisation, single and batched plans.
+"""The online STG planner: rollout, online optimisation, one scenario's plan.
 
 ``rollout`` unrolls the network over the horizon with ``lax.scan`` (behavioural
 layer -> virtual nodes -> graph -> network -> next state); the loss is U_total
 (eq. 21) of that rollout, plus a comfort term (``PlannerConfig.comfort``).
 ``plan`` optimises the network's weights for one scenario with up to K optax
 steps inside one jit-compiled function (a ``while_loop`` that stops once the
-objective has converged) and returns the best feasible iterate. ``plan_batch``
-runs the same function for a batch, split over all local devices with
-``shard_map``.
+objective has converged) and returns the best feasible iterate.
+``plan_scenario`` is that function traceable; ``parallel.plan_batch`` runs it
+over a batch and ``closed_loop.drive`` in receding horizon.
 
 "Online" means there is no training set: each scenario's weights start from the
 same initialisation (the key) and are fitted to that scenario's own rollout.
@@ -17,19 +17,20 @@ Replanning warm-starts from the previous weights (``replan``).
 from __future__ import annotations
 
 import functools
-from typing import Any
+from typing import Any, Literal
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.experimental import multihost_utils
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from stgjax import behavior, graph, metrics, potentials
+from stgjax.config import PlannerConfig
 from stgjax.model import STGNet
-from stgjax.types import FSPS, Plan, PlannerConfig, Scenario
+from stgjax.types import FSPS, Plan, Scenario
+
+Mode = Literal["map", "vmap"]  # a batch per device: lax.map (CPU) or vmap (accelerators)
 
 
 @flax.struct.dataclass
@@ -53,6 +54,18 @@ class Rollout:
     loss: jax.Array
 
 
+def check_inputs(scenario: Scenario, cfg: PlannerConfig, batched: bool) -> None:
+    """Host-side checks of a planner call, before anything is traced: the
+    config's type, the scenario's type, horizon, batch axis and (for concrete
+    arrays) ``Scenario.validate()``.
+
+    Raises:
+      ValueError: naming the field at fault and the fix.
+    """
+    _check_config(cfg)
+    _check_scenario(scenario, cfg, batched)
+
+
 def _check_config(cfg: PlannerConfig) -> None:
     if not isinstance(cfg, PlannerConfig):
         raise ValueError(f"cfg must be a stgjax.PlannerConfig, got {type(cfg).__name__}")
@@ -71,6 +84,12 @@ def _check_scenario(scenario: Scenario, cfg: PlannerConfig, batched: bool) -> No
         raise ValueError(f"scenario.ego has shape {scenario.ego.shape}; expected {want}")
     if not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(scenario)):
         scenario.validate()
+        dt = np.asarray(scenario.dt)
+        if not np.allclose(dt, cfg.dt, rtol=1e-6):
+            raise ValueError(
+                f"Scenario.dt={dt.ravel()[0]:g} s but PlannerConfig.dt={cfg.dt:g} s: plan with "
+                "PlannerConfig(dt=scenario.dt) or record the scenario at the config's step"
+            )
 
 
 def _shift(scenario: Scenario) -> tuple[Scenario, jax.Array]:
@@ -84,6 +103,7 @@ def _shift(scenario: Scenario) -> tuple[Scenario, jax.Array]:
     return shifted, s0
 
 
+@jax.named_scope("rollout")
 def rollout(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Rollout:
     """Unrolls the network over N steps from the scenario's ego state.
 
@@ -131,12 +151,15 @@ def rollout(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Rollout:
     return Rollout(positions, u_o, u_v, jerk, attention, u_total, loss)
 
 
-def optimiser(cfg: PlannerConfig) -> optax.GradientTransformation:
-    """Adam on the clipped gradient; steps with a non-finite gradient are skipped."""
+def optimiser(cfg: PlannerConfig, eps_root: float = 0.0) -> optax.GradientTransformation:
+    """Adam on the clipped gradient; steps with a non-finite gradient are skipped.
+
+    ``eps_root`` > 0 (``replan(differentiable=True)``) keeps Adam's square root
+    away from 0, where its derivative is infinite, for gradients through the
+    optimisation (optax's advice for meta-gradients)."""
     o = cfg.optimiser
-    return optax.apply_if_finite(
-        optax.chain(optax.clip_by_global_norm(o.clip_norm), optax.adam(o.learning_rate)), 5
-    )
+    adam = optax.adam(o.learning_rate, eps_root=eps_root)
+    return optax.apply_if_finite(optax.chain(optax.clip_by_global_norm(o.clip_norm), adam), 5)
 
 
 def _neutral(params: Any, on: jax.Array | bool) -> Any:
@@ -186,15 +209,24 @@ class _Best:
     it: jax.Array
 
 
-def _optimise(params: Any, opt_state: Any, scenario: Scenario, cfg: PlannerConfig) -> Plan:
+@jax.named_scope("optimise")
+def _optimise(
+    params: Any,
+    opt_state: Any,
+    scenario: Scenario,
+    cfg: PlannerConfig,
+    differentiable: bool = False,
+) -> Plan:
     """Up to K Adam steps from ``params``; keeps the best iterate (``better``).
 
     Stops early once the best loss has improved by less than ``tol`` (relative)
     over the last ``patience`` steps, so under ``lax.map`` a converged
-    scenario costs no more steps.
+    scenario costs no more steps. ``differentiable``: exactly K steps in a
+    ``fori_loop`` (a scan), which reverse-mode differentiation goes through;
+    the early stop's ``while_loop`` does not.
     """
     shifted, s0 = _shift(scenario)
-    tx = optimiser(cfg)
+    tx = optimiser(cfg, eps_root=1e-12 if differentiable else 0.0)
     o = cfg.optimiser
 
     def evaluate(p, it):
@@ -228,7 +260,11 @@ def _optimise(params: Any, opt_state: Any, scenario: Scenario, cfg: PlannerConfi
     history = jnp.full((o.iters,), jnp.nan, jnp.float32)
     anchor = (jnp.float32(jnp.inf), jnp.bool_(False))
     carry = (jnp.int32(0), params, opt_state, worst, history, anchor, jnp.int32(0))
-    it, p, s, best, history, _, _ = jax.lax.while_loop(running, step, carry)
+    if differentiable:
+        carry = jax.lax.fori_loop(0, o.iters, lambda _, c: step(c), carry)
+    else:
+        carry = jax.lax.while_loop(running, step, carry)
+    it, p, s, best, history, _, _ = carry
     best = keep(evaluate(p, it)[1], best)
     positions = best.positions.at[:, 0].add(s0)
     vel, acc, jerk = metrics.kinematics(positions, scenario, cfg.dt)
@@ -250,8 +286,11 @@ def _optimise(params: Any, opt_state: Any, scenario: Scenario, cfg: PlannerConfi
     )
 
 
-def _plan_one(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> Plan:
-    """Optimises from ``starts`` initialisations, and while no iterate is
+def plan_scenario(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> Plan:
+    """The planner for one scenario, traceable (no host checks; ``plan`` and
+    ``parallel.plan_batch`` jit, map and shard it).
+
+    Optimises from ``starts`` initialisations, and while no iterate is
     feasible from more, up to ``1 + restarts`` in all, keeping the best plan
     (feasible first, then the lower objective). Attempt 0 starts from the
     weights of ``fold_in(key, 0)``, attempt 1 from the neutral plan
@@ -284,20 +323,67 @@ def _plan_one(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> Plan:
     return plan
 
 
-_optimise_jit = jax.jit(_optimise, static_argnames="cfg")
+def _optimise_numbers(params, opt_state, scenario, numbers, cfg, differentiable):
+    return _optimise(params, opt_state, scenario, cfg.with_numbers(numbers), differentiable)
+
+
+_optimise_jit = jax.jit(_optimise_numbers, static_argnames=("cfg", "differentiable"))
 _init_jit = jax.jit(_init, static_argnames="cfg")
 
 
-def _default_key(key: jax.Array | None) -> jax.Array:
+def default_key(key: jax.Array | None) -> jax.Array:
+    """``key``, or ``jax.random.key(0)`` when None."""
     return jax.random.key(0) if key is None else key
 
 
-def _key_data(key: jax.Array | None) -> jax.Array:
-    """uint32 data of a typed or legacy key (what ``_batched`` takes: plain
+def key_data(key: jax.Array | None) -> jax.Array:
+    """uint32 data of a typed or legacy key (what ``per_device`` takes: plain
     arrays can be placed on every device of every process)."""
-    key = _default_key(key)
+    key = default_key(key)
     typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
     return jax.random.key_data(key) if typed else key
+
+
+def per_device(cfg: PlannerConfig, mode: Mode = "map"):
+    """The body every device runs: (batch, key data, numbers) -> Plan for the
+    batch, ``plan_scenario`` under ``lax.map`` (``mode="map"``) or
+    ``jax.vmap``. ``cfg`` is the static part; ``numbers`` (``per_scenario``)
+    hold one value of every traced number per scenario."""
+
+    def one(sc: Scenario, nums: dict, key: jax.Array) -> Plan:
+        return plan_scenario(sc, cfg.with_numbers(nums), key)
+
+    def run(batch: Scenario, data: jax.Array, numbers: dict) -> Plan:
+        key = jax.random.wrap_key_data(data)
+        if mode == "vmap":
+            return jax.vmap(one, in_axes=(0, 0, None))(batch, numbers, key)
+        return jax.lax.map(lambda xs: one(*xs, key), (batch, numbers))
+
+    return run
+
+
+def per_scenario(cfg: PlannerConfig, n: int) -> dict[str, jax.Array]:
+    """``cfg.numbers()``, each broadcast to (n,) float32: a number may be a
+    scalar or hold one value per scenario.
+
+    Raises:
+      ValueError: a number whose shape is neither () nor (n,).
+    """
+    out = {}
+    for name, value in cfg.numbers().items():
+        x = jnp.asarray(value, jnp.float32)
+        if x.shape not in ((), (n,)):
+            raise ValueError(
+                f"PlannerConfig number {name} has shape {x.shape}; give one value, or one "
+                f"per scenario ({n},)"
+            )
+        out[name] = jnp.broadcast_to(x, (n,))
+    return out
+
+
+@functools.lru_cache(maxsize=32)
+def _single_device(static: PlannerConfig):
+    return jax.jit(per_device(static, "map"))
 
 
 def init(
@@ -305,9 +391,8 @@ def init(
 ) -> tuple[Any, Any]:
     """Initial network weights and optimiser state for ``scenario``'s padding."""
     cfg = PlannerConfig() if cfg is None else cfg
-    _check_config(cfg)
-    _check_scenario(scenario, cfg, batched=False)
-    return _init_jit(scenario.replace(meta=()), cfg, _default_key(key))
+    check_inputs(scenario, cfg, batched=False)
+    return _init_jit(scenario.replace(meta=()), cfg.static(), default_key(key))
 
 
 def plan(
@@ -327,239 +412,43 @@ def plan(
     Returns:
       ``Plan`` with positions (N+1, 2), velocities, attention (N, A), loss,
       loss_history (K,), feasible, and the weights for warm starts.
+
+    Not reverse-differentiable (the starts, restarts and early stop are
+    ``while_loop``s); differentiate through ``replan(..., differentiable=True)``.
+    Configs that differ only in their numbers (``config.NUMBERS``) reuse the
+    compiled function.
     """
     cfg = PlannerConfig() if cfg is None else cfg
-    _check_config(cfg)
-    _check_scenario(scenario, cfg, batched=False)
+    check_inputs(scenario, cfg, batched=False)
     # the body of plan_batch's lax.map, so that plan() and plan_batch() agree to
     # the bit: Adam's normalised steps amplify float differences of two
     # differently compiled programs into different plans
     one = jax.tree.map(lambda x: x[None], scenario.replace(meta=()))
-    out = _batched(cfg, (jax.local_devices()[0],), "map")(one, _key_data(key))
+    out = _single_device(cfg.static())(one, key_data(key), per_scenario(cfg, 1))
     return jax.tree.map(lambda x: x[0], out)
 
 
-def replan(scenario: Scenario, cfg: PlannerConfig, params: Any, opt_state: Any) -> Plan:
+def replan(
+    scenario: Scenario,
+    cfg: PlannerConfig,
+    params: Any,
+    opt_state: Any,
+    *,
+    differentiable: bool = False,
+) -> Plan:
     """Warm-started plan: continues from previous weights and optimiser state.
 
     For receding-horizon replanning; use a config with few optimiser steps
     (``cfg.replace(iters=5)``) for an online budget.
+
+    ``differentiable=True`` takes exactly K steps (no early stop), so that
+    ``jax.grad`` of a plan metric with respect to the config's numbers (say
+    ``potential.b1``, passed as a tracer), the scenario or the weights goes
+    through it. ``plan`` is not reverse-differentiable: its restarts and
+    early stop are ``while_loop``s.
     """
-    _check_config(cfg)
-    _check_scenario(scenario, cfg, batched=False)
-    return _optimise_jit(params, opt_state, scenario.replace(meta=()), cfg)
-
-
-@functools.lru_cache(maxsize=32)
-def _batched(cfg: PlannerConfig, devices: tuple, mode: str):
-    """The jitted batch planner on ``devices`` (a 1-D mesh): (batch, key data) -> Plan."""
-
-    def per_shard(batch, key_data):
-        key = jax.random.wrap_key_data(key_data)
-        if mode == "vmap":
-            return jax.vmap(_plan_one, in_axes=(0, None, None))(batch, cfg, key)
-        return jax.lax.map(lambda sc: _plan_one(sc, cfg, key), batch)
-
-    if len(devices) == 1:
-        return jax.jit(per_shard)
-    mesh = Mesh(np.asarray(devices), ("batch",))
-    spec = PartitionSpec("batch")
-    return jax.jit(
-        jax.shard_map(
-            per_shard,
-            mesh=mesh,
-            in_specs=(spec, PartitionSpec()),
-            out_specs=spec,
-            check_vma=False,
-        )
-    )
-
-
-def plan_batch(
-    scenarios: Scenario,
-    cfg: PlannerConfig | None = None,
-    key: jax.Array | None = None,
-    *,
-    devices: int | None = None,
-    mode: str = "map",
-) -> Plan:
-    """Plans a batch of scenarios (leading axis n) in one jit-compiled call.
-
-    Every scenario starts from the same initial weights (``key``), so the
-    result equals a loop of ``plan(scenarios[i], cfg, key)``. The batch is
-    split over ``devices`` local devices (default: all) with ``shard_map``;
-    each device runs its share with ``lax.map`` (``mode="map"``, fastest on
-    CPU) or ``jax.vmap`` (``mode="vmap"``, better on accelerators).
-
-    Under ``jax.distributed`` (after ``jax.distributed.initialize``; on CPU
-    with ``jax_cpu_collectives_implementation="gloo"``) every process calls
-    it with the same batch, the batch is split over the devices of all
-    processes, and every process gets the whole result.
-
-    Returns:
-      ``Plan`` with a leading axis n on every leaf.
-    """
-    cfg = PlannerConfig() if cfg is None else cfg
-    _check_config(cfg)
-    if mode not in ("map", "vmap"):
-        raise ValueError(f"mode={mode!r}: use 'map' or 'vmap'")
-    _check_scenario(scenarios, cfg, batched=True)
-    if scenarios.ego.shape[0] == 0:
-        raise ValueError("plan_batch got an empty batch (scenarios.ego.shape[0] == 0)")
-    fn, args, finish = _prepare(scenarios, cfg, key, devices, mode)
-    return finish(fn(*args))
-
-
-def _prepare(
-    scenarios: Scenario, cfg: PlannerConfig, key: jax.Array | None, devices: int | None, mode: str
-) -> tuple[Any, tuple, Any]:
-    """``plan_batch`` in parts: ``(fn, args, finish)`` with ``finish(fn(*args))``
-    the Plan, so that callers can time ``fn.lower(*args).compile()`` apart.
-
-    One process: the batch padded to a multiple of the devices used. Under
-    ``jax.distributed``: every process's devices; each process places its
-    own devices' shards of the (same) full batch, and ``finish`` gathers the
-    whole result onto every process.
-    """
-    n = scenarios.ego.shape[0]
-    batch = scenarios.replace(meta=())
-    data = _key_data(key)
-    if jax.process_count() == 1:
-        local = jax.local_devices()
-        n_dev = len(local) if devices is None else devices
-        if not 1 <= n_dev <= len(local):
-            raise ValueError(f"devices={devices}: this host has {len(local)} local devices")
-        n_dev = min(n_dev, n)
-        fn = _batched(cfg, tuple(local[:n_dev]), mode)
-        return fn, (_pad(batch, n, n_dev), data), lambda out: jax.tree.map(lambda x: x[:n], out)
-    if devices is not None:
-        raise ValueError(
-            f"devices={devices} selects local devices of one process; under "
-            "jax.distributed every device of every process is used: leave it None"
-        )
-    every = tuple(jax.devices())  # every process's, in the same order everywhere
-    mesh = Mesh(np.asarray(every), ("batch",))
-    host = jax.tree.map(np.asarray, _pad(batch, n, len(every)))
-
-    def place(x: np.ndarray, spec: PartitionSpec) -> jax.Array:
-        return jax.make_array_from_callback(x.shape, NamedSharding(mesh, spec), lambda i: x[i])
-
-    args = (
-        jax.tree.map(lambda x: place(x, PartitionSpec("batch")), host),
-        place(np.asarray(data), PartitionSpec()),
-    )
-
-    def finish(out: Plan) -> Plan:
-        out = multihost_utils.process_allgather(out, tiled=True)
-        return jax.tree.map(lambda x: jnp.asarray(x[:n]), out)
-
-    return _batched(cfg, every, mode), args, finish
-
-
-def _pad(batch: Scenario, n: int, n_dev: int) -> Scenario:
-    """Repeats the last scenario so that ``n_dev`` divides the batch."""
-    pad = (-n) % n_dev
-    if not pad:
-        return batch
-    return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), batch)
-
-
-@flax.struct.dataclass
-class Drive:
-    """A closed-loop, receding-horizon run.
-
-    Attributes:
-      positions: (T+1, 2) executed (s, d) [m]; velocities: (T+1, 2) [m/s].
-      attention: (T, A) ego<-actor attention of the plan each step came from.
-      feasible: (R,) bool, each replan's plan was feasible.
-      cold: (R,) bool, the plan came from scratch (the first one, and every
-        warm replan that was not feasible).
-      replan_ms: (R,) wall time of each (re)plan [ms].
-    """
-
-    positions: jax.Array
-    velocities: jax.Array
-    attention: jax.Array
-    feasible: jax.Array
-    cold: jax.Array
-    replan_ms: jax.Array
-
-
-def window(task: Scenario, k0: int, state: jax.Array, accel: jax.Array, horizon: int) -> Scenario:
-    """The planner's scenario at step ``k0`` of a longer recording: actors of
-    k0..k0+horizon, the ego at ``state`` (4,) with ``accel`` (2,)."""
-    sl = slice(k0, k0 + horizon + 1)
-    return task.replace(
-        ego=jnp.asarray(state, jnp.float32),
-        ego_accel=jnp.asarray(accel, jnp.float32),
-        actors=task.actors[sl],
-        actor_speed=task.actor_speed[sl],
-        actor_valid=task.actor_valid[sl],
-        sl2015=task.sl2015[sl],
-        meta=(),
-    )
-
-
-def drive(
-    task: Scenario,
-    cfg: PlannerConfig | None = None,
-    key: jax.Array | None = None,
-    *,
-    execute: int = 5,
-    replan_iters: int = 5,
-) -> Drive:
-    """Receding-horizon driving along a recording longer than the horizon.
-
-    Plans from scratch once, then every ``execute`` steps warm-starts from the
-    previous weights (``replan`` with ``replan_iters`` steps) on the next
-    window, and executes the first ``execute`` steps of each plan. A warm
-    replan that is not feasible is replaced by a plan from scratch (``plan``
-    with all of ``cfg``'s iterations and restarts, a fresh key). The actors
-    replay their recording (they do not react to the ego).
-
-    Args:
-      task: a ``Scenario`` covering T > horizon steps (``scenarios.merge()``).
-    """
-    import time
-
-    cfg = PlannerConfig() if cfg is None else cfg
-    _check_config(cfg)
-    n = cfg.horizon
-    total = task.actors.shape[0] - 1
-    if total < n:
-        raise ValueError(f"task covers {total} steps, fewer than the horizon {n}")
-    if not 1 <= execute <= n:
-        raise ValueError(f"execute={execute} must be in 1..{n}")
-    few = cfg.replace(iters=replan_iters)
-    key = _default_key(key)
-    state, accel = task.ego, task.ego_accel
-    positions, velocities = [task.ego[None, :2]], [task.ego[None, 2:]]
-    attention, feasible, cold, times = [], [], [], []
-    params = opt_state = None
-    k = 0
-    while k + n <= total:
-        scene = window(task, k, state, accel, n)
-        t0 = time.perf_counter()
-        p = None if params is None else replan(scene, few, params, opt_state)
-        cold.append(p is None or not bool(p.feasible))
-        if cold[-1]:  # the first plan, or the warm start got stuck
-            key, sub = jax.random.split(key)
-            p = plan(scene, cfg, sub)
-        jax.block_until_ready(p.positions)
-        times.append(1e3 * (time.perf_counter() - t0))
-        params, opt_state = p.params, p.opt_state
-        positions.append(p.positions[1 : execute + 1])
-        velocities.append(p.velocities[1 : execute + 1])
-        attention.append(p.attention[:execute])
-        feasible.append(p.feasible)
-        state = jnp.concatenate([p.positions[execute], p.velocities[execute]])
-        accel = p.accelerations[execute]
-        k += execute
-    return Drive(
-        positions=jnp.concatenate(positions),
-        velocities=jnp.concatenate(velocities),
-        attention=jnp.concatenate(attention),
-        feasible=jnp.stack(feasible),
-        cold=jnp.asarray(cold),
-        replan_ms=jnp.asarray(times),
+    check_inputs(scenario, cfg, batched=False)
+    numbers = cfg.numbers()
+    return _optimise_jit(
+        params, opt_state, scenario.replace(meta=()), numbers, cfg.static(), differentiable
     )

@@ -13,7 +13,8 @@ import jax
 import jax.numpy as jnp
 
 from stgjax import behavior
-from stgjax.types import PlannerConfig, PotentialConfig, Scenario
+from stgjax.config import PlannerConfig, PotentialConfig
+from stgjax.types import Scenario
 
 FAR = 1e3  # m, sentinel distance of an empty slot
 GAP_SOFTNESS = 0.5  # m, width of the smooth floor of the longitudinal gap

@@ -1,4 +1,4 @@
-"""Data contracts of stgjax: scenario pytrees, plans, metrics and frozen configs.
+"""Data contracts of stgjax: the scenario, limit, plan and metric pytrees.
 
 Arrays are float32 and shapes are given for one scenario; a batch adds a
 leading axis to every array leaf. Positions are Frenet (s, d) in metres of the
@@ -7,13 +7,17 @@ scenario's reference path (d positive to the left), speeds m/s, time step
 
 Validation happens here, on the host, before anything is traced: every bad
 input raises ``ValueError`` naming the field and what to do about it.
+
+Where a pytree lives: the contracts that cross modules (what users pass in and
+get back) live here; a pytree used by one producer and its callers lives with
+that producer (``planner.Rollout``, ``behavior.Constraints``,
+``frenet.ReferencePath``, ``baselines.frenet.MFPPlan``, ``closed_loop.Drive``).
+The configs are in ``config``, the host builders in ``builders``.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import numbers
-from collections.abc import Mapping, Sequence
+import enum
 from typing import Any
 
 import flax.struct
@@ -23,242 +27,21 @@ import numpy as np
 
 from stgjax import frenet
 
-DTT = 0  # driving through traffic
-FSPS = 1  # follow a specific path and speed
-TASKS = {"DTT": DTT, "FSPS": FSPS}
 
-DEFAULT_MAX_ACTORS = 24
+class Task(enum.IntEnum):
+    """The paper's two tasks (§IV-A), stored as ``Scenario.task`` (int32)."""
+
+    DTT = 0  # driving through traffic
+    FSPS = 1  # follow a specific path and speed
+
+
+DTT, FSPS = Task.DTT, Task.FSPS
+TASKS = {t.name: int(t) for t in Task}
+
+DEFAULT_MAX_ACTORS = 24  # A, actor slots
+DEFAULT_CAR_SIZE = (4.5, 1.8)  # (length, width) [m], also of empty slots
 MIN_MAX_ACTORS = 20
 DEFAULT_MAX_LANES = 6
-
-
-# --------------------------------------------------------------------------- configs
-
-
-def _positive(obj: Any, name: str, minimum: float | None = None) -> None:
-    value = getattr(obj, name)
-    ok = np.isfinite(value) and (value >= minimum if minimum is not None else value > 0)
-    if not ok:
-        bound = f">= {minimum}" if minimum is not None else "> 0"
-        raise ValueError(f"{type(obj).__name__}.{name}={value} must be {bound}")
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelConfig:
-    """The STG network (paper §III-C).
-
-    Attributes:
-      n_virtual: N_V, virtual nodes per direction (eqs. 7, 10).
-      width: r, node-embedding size of each GAT layer (eq. 11).
-      heads: attention heads per layer; ``width`` is split between them.
-      layers: GAT layers.
-      mlp_hidden: hidden width of the two-layer MLP decoder (eq. 14).
-      attention: ``"dense"`` (block-dense masked attention on the fixed STG
-        layout, the default, fastest on CPU) or ``"segment"`` (jraph-style
-        segment softmax over the GraphsTuple's edge list; works on any graph).
-      logit_norm: the output logits of each softmax (eq. 15) are centred and
-        scaled to this root-mean-square, z <- logit_norm z / sqrt(mean(z^2) + 1),
-        which bounds how sharply the softmax can pick one virtual node (at 3.0
-        a single node can still take > 0.999 of the weight) and keeps its
-        gradient alive; None: the raw logits of eq. (14), which Adam drives
-        into saturation within a few steps.
-    """
-
-    n_virtual: int = 9
-    width: int = 32
-    heads: int = 2
-    layers: int = 2
-    mlp_hidden: int = 64
-    attention: str = "dense"
-    logit_norm: float | None = 3.0
-
-    def __post_init__(self):
-        _positive(self, "n_virtual", minimum=2)
-        _positive(self, "width")
-        _positive(self, "heads")
-        _positive(self, "layers")
-        _positive(self, "mlp_hidden")
-        if self.width % self.heads:
-            raise ValueError(
-                f"ModelConfig.width={self.width} must be divisible by heads={self.heads}"
-            )
-        if self.logit_norm is not None and not (
-            np.isfinite(self.logit_norm) and self.logit_norm > 0
-        ):
-            raise ValueError(f"ModelConfig.logit_norm={self.logit_norm} must be > 0 or None")
-        if self.attention not in ("dense", "segment"):
-            raise ValueError(f"ModelConfig.attention={self.attention!r}: use 'dense' or 'segment'")
-
-
-@dataclasses.dataclass(frozen=True)
-class PotentialConfig:
-    """Constants of the potential functions, eqs. (17)-(21).
-
-    The paper gives none; these defaults serve STG, MFP and every metric.
-
-    Attributes:
-      b1, b2, eps1: U_long = b1 / (b2 |ds| + eps1)^2 (eq. 17); b1 [-], b2 [1/m].
-      b3, b4: U_lat = b3 U_long / (b4 |dd| + eps1)^2 (eq. 18); b4 [1/m].
-      c1, c2, eps2: U_v = c1 (c2 / (U_o + eps2))^(s_dot_max / s_dot) (eq. 20).
-        c2 > eps2, so a slow ego costs more when the risk is low.
-      speed_floor: s_dot in the exponent of U_v is clamped to at least this
-        [m/s], so that a standing ego gives a large but finite potential.
-    """
-
-    b1: float = 100.0
-    b2: float = 1.0
-    b3: float = 1.0
-    b4: float = 1.0
-    eps1: float = 1.0
-    c1: float = 1.0
-    c2: float = 2.0
-    eps2: float = 1.0
-    speed_floor: float = 2.0
-
-    def __post_init__(self):
-        for name in ("b1", "b2", "b3", "b4", "eps1", "c1", "c2", "eps2", "speed_floor"):
-            _positive(self, name)
-        if self.c2 <= self.eps2:
-            raise ValueError(
-                f"PotentialConfig.c2={self.c2} must exceed eps2={self.eps2}: otherwise U_v "
-                "rewards a slow ego on an empty road"
-            )
-
-
-@dataclasses.dataclass(frozen=True)
-class OptimiserConfig:
-    """Online optimisation of the network weights for one scenario.
-
-    Attributes:
-      iters: K, Adam steps inside the jitted plan.
-      learning_rate: Adam step size.
-      clip_norm: global gradient-norm clip applied before Adam.
-      restarts: when no iterate is feasible, re-initialise the weights (from
-        ``fold_in(key, r)``) and optimise again, at most this many times.
-      starts: initialisations always optimised, the best plan kept: the
-        random weights of the key and (from 2) the neutral plan. One start
-        leaves the plan to the luck of the key (median high-density U_total
-        125-141 over four keys on 30 SUMO scenarios of seed 7).
-      patience, tol: early stop: an attempt ends once its best objective
-        (feasible first) has fallen by less than ``tol`` (relative) over
-        ``patience`` consecutive steps; ``patience >= iters`` never stops early.
-    """
-
-    iters: int = 30
-    learning_rate: float = 3e-3
-    clip_norm: float = 10.0
-    restarts: int = 2
-    starts: int = 2
-    patience: int = 10
-    tol: float = 1e-3
-
-    def __post_init__(self):
-        for name in ("iters", "patience"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-                raise ValueError(f"OptimiserConfig.{name}={value!r} must be an int >= 1")
-        if (
-            isinstance(self.starts, bool)
-            or not isinstance(self.starts, numbers.Integral)
-            or self.starts < 1
-        ):
-            raise ValueError(f"OptimiserConfig.starts={self.starts!r} must be an int >= 1")
-        if not isinstance(self.restarts, int) or self.restarts < 0:
-            raise ValueError(f"OptimiserConfig.restarts={self.restarts} must be an int >= 0")
-        _positive(self, "learning_rate")
-        _positive(self, "clip_norm")
-        _positive(self, "tol", minimum=0.0)
-
-
-@dataclasses.dataclass(frozen=True)
-class Tolerance:
-    """Slack of the feasibility checks in ``metrics.evaluate`` (float32 rounding).
-
-    Attributes:
-      speed: m/s on the speed window.
-      accel: m/s^2 on the acceleration limits.
-      road: m on the road bounds.
-    """
-
-    speed: float = 1e-2
-    accel: float = 5e-2
-    road: float = 1e-2
-
-    def __post_init__(self):
-        for name in ("speed", "accel", "road"):
-            _positive(self, name, minimum=0.0)  # NaN would switch a check off
-
-
-@dataclasses.dataclass(frozen=True)
-class PlannerConfig:
-    """Everything static about a plan; hashable, so usable as a jit static argument.
-
-    Attributes:
-      horizon: N, planning steps (5 s at dt = 0.1 s).
-      dt: t_s, sampling period [s].
-      virtual_nodes: ``"kinematic"`` (default: windows that respect the speed,
-        acceleration and road limits by construction) or ``"paper"`` (eqs.
-        (5)-(10) read literally).
-      jerk_max: a hard comfort jerk bound on the kinematic windows [m/s^3],
-        doubled while an actor is inside the safety gap; None (default) for no
-        bound: a bound that keeps plans comfortable also forbids a lane change or
-        a firm brake within the horizon, so the comfort term is used instead
-        (measured in ``benchmarks/RESULTS.md``).
-      comfort: weight of the comfort term added to U_total in the planner's
-        objective, ``comfort * sum_k |J_k|^2`` [s^6/m^2] (the jerk J by finite
-        differences from the initial acceleration); 0 for the paper's loss alone.
-      path_weight: in FSPS (follow a path), weight of the lateral offset from
-        the path added to the objective, ``path_weight * sum_k d_k^2`` [1/m^2]:
-        without it U_lat pushes the ego to the edge of its lane, away from the
-        actors in the next lanes. DTT has no path to follow and ignores it.
-      model, potential, optimiser, tolerance: nested settings.
-    """
-
-    horizon: int = 50
-    dt: float = 0.1
-    virtual_nodes: str = "kinematic"
-    jerk_max: float | None = None
-    comfort: float = 1e-3
-    path_weight: float = 0.5
-    model: ModelConfig = ModelConfig()
-    potential: PotentialConfig = PotentialConfig()
-    optimiser: OptimiserConfig = OptimiserConfig()
-    tolerance: Tolerance = Tolerance()
-
-    def __post_init__(self):
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, numbers.Integral):
-            raise ValueError(f"PlannerConfig.horizon={self.horizon!r} must be an int (steps)")
-        _positive(self, "horizon")
-        for name, kind in (
-            ("model", ModelConfig),
-            ("potential", PotentialConfig),
-            ("optimiser", OptimiserConfig),
-            ("tolerance", Tolerance),
-        ):
-            if not isinstance(getattr(self, name), kind):
-                raise TypeError(
-                    f"PlannerConfig.{name}={getattr(self, name)!r} must be a stgjax.{kind.__name__}"
-                )
-        if not (np.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"PlannerConfig.dt={self.dt} must be a positive time step in s")
-        _positive(self, "comfort", minimum=0.0)
-        _positive(self, "path_weight", minimum=0.0)
-        if self.jerk_max is not None and not (np.isfinite(self.jerk_max) and self.jerk_max > 0):
-            raise ValueError(f"PlannerConfig.jerk_max={self.jerk_max} must be > 0 m/s^3 or None")
-        if self.virtual_nodes not in ("kinematic", "paper"):
-            raise ValueError(
-                f"PlannerConfig.virtual_nodes={self.virtual_nodes!r}: use 'kinematic' or 'paper'"
-            )
-
-    def replace(self, **changes: Any) -> PlannerConfig:
-        """A copy with top-level fields changed; ``iters=`` sets the optimiser's K."""
-        if "iters" in changes:
-            iters = changes.pop("iters")
-            changes["optimiser"] = dataclasses.replace(self.optimiser, iters=iters)
-        return dataclasses.replace(self, **changes)
-
-
-# --------------------------------------------------------------------------- pytrees
 
 
 @flax.struct.dataclass
@@ -333,6 +116,8 @@ class Scenario:
       reference_path: the Frenet frame's polyline.
       sl2015: (N+1, 2) the ego's own SUMO (SL2015) trajectory [m];
         sl2015_valid: () bool, False when the scenario has none.
+      dt: () the time step of the recording [s]; it must equal
+        ``PlannerConfig.dt`` (checked when planning).
       meta: host-side description (density, seed, SUMO ids, net file), a tuple
         of (key, value) pairs; not a pytree leaf.
     """
@@ -354,6 +139,7 @@ class Scenario:
     reference_path: frenet.ReferencePath
     sl2015: jax.Array
     sl2015_valid: jax.Array
+    dt: jax.Array
     meta: tuple = flax.struct.field(pytree_node=False, default=())
 
     @property
@@ -402,6 +188,7 @@ class Scenario:
             "task": lead,
             "sl2015": lead + (n1, 2),
             "sl2015_valid": lead,
+            "dt": lead,
         }
         for name, shape in expected.items():
             got = np.shape(getattr(self, name))
@@ -449,6 +236,9 @@ class Scenario:
         used = valid.any(axis=-2)
         if np.any(np.where(used[..., None], np.asarray(self.actor_size), 1.0) <= 0):
             raise ValueError("Scenario.actor_size must be positive for every used actor slot")
+        dt = np.asarray(self.dt)
+        if not (np.all(np.isfinite(dt)) and np.all(dt > 0)):
+            raise ValueError(f"Scenario.dt={dt} must be a positive time step in s")
         if np.any(np.asarray(self.lane_width) <= 0):
             raise ValueError("Scenario.lane_width must be > 0 m")
         if np.any(np.asarray(self.d_lower) > np.asarray(self.d_upper)):
@@ -550,191 +340,3 @@ class Metrics:
 
 
 # --------------------------------------------------------------------------- host helpers
-
-
-def _array(name: str, value: Any, shape: tuple[int, ...] | None = None) -> np.ndarray:
-    try:
-        out = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{name} must be numeric: {err}") from None
-    if shape is not None and out.shape != shape:
-        raise ValueError(f"{name} has shape {out.shape}, expected {shape}")
-    return out
-
-
-def make_scenario(
-    ego: Sequence[float],
-    actors: np.ndarray | None = None,
-    actor_speed: np.ndarray | None = None,
-    actor_size: np.ndarray | None = None,
-    *,
-    actor_valid: np.ndarray | None = None,
-    ego_accel: Sequence[float] = (0.0, 0.0),
-    ego_size: Sequence[float] = (4.5, 1.8),
-    lane_centers: Sequence[float] = (-3.2, 0.0, 3.2),
-    lane_width: float = 3.2,
-    limits: Limits | None = None,
-    task: str | int = "DTT",
-    reference_path: frenet.ReferencePath | np.ndarray | None = None,
-    sl2015: np.ndarray | None = None,
-    horizon: int = 50,
-    max_actors: int = DEFAULT_MAX_ACTORS,
-    max_lanes: int = DEFAULT_MAX_LANES,
-    meta: Mapping[str, Any] | None = None,
-) -> Scenario:
-    """Builds a padded, validated ``Scenario`` from plain arrays, on the host.
-
-    Args:
-      ego: (4,) (s, d, s_dot, d_dot) [m, m, m/s, m/s].
-      actors: (N+1, n, 2) actor centres (s, d) over the horizon, or None.
-      actor_speed: (N+1, n) longitudinal speeds [m/s]; by default the finite
-        difference of ``actors[..., 0]``.
-      actor_size: (n, 2) (length, width) [m]; default 4.5 x 1.8 m.
-      actor_valid: (N+1, n) bool; default: all True.
-      ego_accel: (2,) initial (s_ddot, d_ddot) [m/s^2].
-      ego_size: (2,) (length, width) [m].
-      lane_centers: d of every lane centre [m]; the road spans the lanes'
-        outer edges.
-      lane_width: [m].
-      limits: Routine 1 parameters; ``Limits.create()`` by default.
-      task: "DTT" / "FSPS" or 0 / 1.
-      reference_path: a ``frenet.ReferencePath`` or a (P, 2) Cartesian
-        polyline; default a straight line along x through the origin.
-      sl2015: (N+1, 2) the ego's SUMO trajectory, if there is one.
-      horizon: N.
-      max_actors: A, the padding budget (>= 20).
-      max_lanes: L, the lane padding budget.
-      meta: host-side description kept in ``Scenario.meta``.
-
-    Returns:
-      A ``Scenario`` with A actor slots, empty slots masked.
-
-    Raises:
-      ValueError: naming the field at fault.
-    """
-    if not isinstance(horizon, int | np.integer) or horizon <= 0:
-        raise ValueError(f"horizon={horizon} must be a positive int")
-    if max_actors < MIN_MAX_ACTORS:
-        raise ValueError(f"max_actors={max_actors} must be >= {MIN_MAX_ACTORS}")
-    n1 = horizon + 1
-    ego = _array("ego", ego, (4,))
-    if actors is None:
-        actors = np.zeros((n1, 0, 2))
-    actors = _array("actors", actors)
-    if actors.ndim != 3 or actors.shape[0] != n1 or actors.shape[2] != 2:
-        raise ValueError(f"actors has shape {actors.shape}, expected ({n1}, n_actors, 2)")
-    n = actors.shape[1]
-    if n > max_actors:
-        raise ValueError(
-            f"actors holds {n} actors, more than the padding budget max_actors={max_actors}: "
-            "raise max_actors or drop distant actors"
-        )
-    if actor_valid is None:
-        actor_valid = np.ones((n1, n), bool)
-    actor_valid = np.asarray(actor_valid)
-    if actor_valid.dtype != np.bool_:
-        raise TypeError(
-            f"actor_valid has dtype {actor_valid.dtype}; it is a mask and must be bool "
-            "(e.g. np.isfinite(x) or an explicit .astype(bool))"
-        )
-    if actor_valid.shape != (n1, n):
-        raise ValueError(f"actor_valid has shape {actor_valid.shape}, expected {(n1, n)}")
-    if actor_speed is None:
-        actor_speed = np.gradient(actors[..., 0], axis=0) / 0.1 if n1 > 1 else np.zeros((n1, n))
-    actor_speed = _array("actor_speed", actor_speed, (n1, n))
-    if actor_size is None:
-        actor_size = np.tile([4.5, 1.8], (n, 1))
-    actor_size = _array("actor_size", actor_size, (n, 2))
-    ego_accel = _array("ego_accel", ego_accel, (2,))
-    ego_size = _array("ego_size", ego_size, (2,))
-    lane_centers = _array("lane_centers", lane_centers)
-    if lane_centers.ndim != 1 or not 1 <= lane_centers.size <= max_lanes:
-        raise ValueError(f"lane_centers must hold 1..{max_lanes} lane centres [m]")
-    if not (np.isfinite(lane_width) and lane_width > 0):
-        raise ValueError(f"lane_width={lane_width} must be > 0 m")
-    for name, value in dict(ego=ego, ego_accel=ego_accel, lane_centers=lane_centers).items():
-        if not np.all(np.isfinite(value)):
-            raise ValueError(f"{name} contains NaN or inf")
-    if not np.all(np.isfinite(actors[actor_valid])):
-        raise ValueError("actors contains NaN or inf in a valid slot")
-    if not np.all(np.isfinite(actor_speed[actor_valid])):
-        raise ValueError("actor_speed contains NaN or inf in a valid slot")
-    if np.any(ego_size <= 0) or not np.all(np.isfinite(ego_size)):
-        raise ValueError(f"ego_size={ego_size.tolist()} must be positive (length, width) in m")
-    if np.any(actor_size <= 0) or not np.all(np.isfinite(actor_size)):
-        raise ValueError("actor_size must be positive (length, width) in m for every actor")
-    if limits is None:
-        limits = Limits.create()
-    if isinstance(task, str):
-        if task not in TASKS:
-            raise ValueError(f"task={task!r}: use one of {sorted(TASKS)}")
-        task = TASKS[task]
-    if task not in TASKS.values():
-        raise ValueError(f"task={task}: use 0 (DTT) or 1 (FSPS)")
-    if reference_path is None:
-        reference_path = np.array([[-500.0, 0.0], [2000.0, 0.0]])
-    if not isinstance(reference_path, frenet.ReferencePath):
-        reference_path = frenet.ReferencePath.from_polyline(reference_path)
-    if sl2015 is None:
-        sl2015_arr, sl2015_valid = np.repeat(ego[None, :2], n1, axis=0), False
-    else:
-        sl2015_arr, sl2015_valid = _array("sl2015", sl2015, (n1, 2)), True
-
-    half = lane_width / 2
-    d_lower = lane_centers.min() - half + ego_size[1] / 2
-    d_upper = lane_centers.max() + half - ego_size[1] / 2
-
-    pad = max_actors - n
-    actors_p = np.concatenate([actors, np.zeros((n1, pad, 2))], axis=1)
-    actors_p = np.where(np.pad(actor_valid, ((0, 0), (0, pad)))[..., None], actors_p, 0.0)
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    scenario = Scenario(
-        ego=f32(ego),
-        ego_accel=f32(ego_accel),
-        ego_size=f32(ego_size),
-        actors=f32(actors_p),
-        actor_speed=f32(np.pad(np.where(actor_valid, actor_speed, 0.0), ((0, 0), (0, pad)))),
-        actor_valid=jnp.asarray(np.pad(actor_valid, ((0, 0), (0, pad)))),
-        actor_size=f32(np.concatenate([actor_size, np.tile([4.5, 1.8], (pad, 1))])),
-        d_lower=f32(d_lower),
-        d_upper=f32(d_upper),
-        lane_width=f32(lane_width),
-        lane_centers=f32(np.pad(lane_centers, (0, max_lanes - lane_centers.size))),
-        lane_valid=jnp.asarray(np.arange(max_lanes) < lane_centers.size),
-        limits=limits,
-        task=jnp.int32(task),
-        reference_path=reference_path,
-        sl2015=f32(sl2015_arr),
-        sl2015_valid=jnp.asarray(sl2015_valid),
-        meta=tuple(sorted((meta or {}).items())),
-    )
-    return scenario.validate()
-
-
-def stack(scenarios: Sequence[Scenario], meta: Mapping[str, Any] | None = None) -> Scenario:
-    """Stacks scenarios of one padding into a batch with a leading axis.
-
-    Their ``meta`` are kept as ``("items", (meta_0, meta_1, ...))``, next to ``meta``.
-    """
-    if not scenarios:
-        raise ValueError("stack needs at least one scenario")
-    stripped = [s.replace(meta=()) for s in scenarios]
-    first = jax.tree_util.tree_flatten_with_path(stripped[0])[0]
-    for i, other in enumerate(stripped[1:], 1):
-        for (path, a), b in zip(first, jax.tree.leaves(other), strict=True):
-            if np.shape(a) != np.shape(b):
-                raise ValueError(
-                    f"stack: scenario {i} has Scenario{jax.tree_util.keystr(path)} of shape "
-                    f"{np.shape(b)}, scenario 0 {np.shape(a)}; build them with the same "
-                    "horizon, max_actors, max_lanes and reference-path max_points"
-                )
-    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *stripped)
-    items = tuple(s.meta for s in scenarios)
-    return batch.replace(meta=tuple(sorted((meta or {}).items())) + (("items", items),))
-
-
-def index(batch: Scenario, i: int) -> Scenario:
-    """Scenario ``i`` of a batch (its own ``meta`` restored when the batch has them)."""
-    one = jax.tree.map(lambda x: x[i], batch.replace(meta=()))
-    items = dict(batch.meta).get("items")
-    return one.replace(meta=items[i] if items is not None else ())

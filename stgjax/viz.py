@@ -7,8 +7,6 @@ leaves matplotlib's backend alone, so figures show in notebooks and with
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -16,7 +14,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Polygon
 
-from stgjax import frenet
+from stgjax import atomic, frenet
 from stgjax.types import Scenario
 
 COLORS = {"STG": "tab:blue", "MFP": "tab:orange", "SL2015": "tab:green"}
@@ -26,17 +24,11 @@ LATERAL_STRETCH = 3.0  # a 200 m stretch of a 10 m road is unreadable at true sc
 def save(fig, path: str | Path) -> Path:
     """Writes ``fig`` to ``path`` atomically and closes it."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110, bbox_inches="tight")
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
-        os.replace(tmp, path)
+        with atomic.replacing(path) as tmp:
+            fig.savefig(tmp, dpi=110, bbox_inches="tight")
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 
@@ -161,7 +153,8 @@ def draw_drive(
     """
     path = task.reference_path
     k1 = positions.shape[0]
-    t = np.arange(k1) * 0.1
+    dt = float(np.asarray(task.dt))
+    t = np.arange(k1) * dt
     actors = np.asarray(task.actors)[:k1]
     used = np.flatnonzero(np.asarray(task.actor_valid)[:k1].any(axis=0))
     names = list(names) or [f"actor {a}" for a in used]
@@ -194,10 +187,10 @@ def draw_drive(
     top.set_aspect(LATERAL_STRETCH)
     top.set_xlabel("x [m]")
     top.set_ylabel(f"y [m] (x{LATERAL_STRETCH:g})")
-    top.set_title(title + f" (rectangles every {every * 0.1:g} s)")
+    top.set_title(title + f" (rectangles every {every * dt:g} s)")
     top.legend(loc="upper left", fontsize=8)
     speed = fig.add_subplot(2, 2, 3)
-    ego_v = np.concatenate([[float(task.ego[2])], np.diff(positions[:, 0]) / 0.1])
+    ego_v = np.concatenate([[float(task.ego[2])], np.diff(positions[:, 0]) / dt])
     speed.plot(t, ego_v * 3.6, color=COLORS["STG"], label="ego (STG)")
     for i, a in enumerate(used):
         v = np.asarray(task.actor_speed)[:k1, a] * 3.6

@@ -3,6 +3,7 @@ kinematic mode's feasibility by construction."""
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -100,8 +101,11 @@ def test_graph_layout_is_fixed_by_the_budget():
     a, n_v = sc.max_actors, SMALL.model.n_virtual
     for valid in (sc.actor_valid[1], jnp.zeros_like(sc.actor_valid[1])):
         g = graph.build_graph(state, sc.actors[1], valid, v_s, v_d, 0.1)
-        assert g.nodes["x"].shape == (1 + a + 2 * n_v, graph.NODE_FEATURES)
-        assert g.senders.shape == (2 * a + 2 * n_v + 4 * (n_v - 1),)
+        n_edges = 2 * a + 2 * n_v + 4 * (n_v - 1)  # actor<->ego, ego->V, V<->V neighbours
+        chex.assert_shape(g.nodes["x"], (1 + a + 2 * n_v, graph.NODE_FEATURES))
+        chex.assert_shape(
+            [g.senders, g.receivers, g.edges["x"]], [(n_edges,), (n_edges,), (n_edges, 1)]
+        )
         assert int(g.n_node[0]) == 1 + a + 2 * n_v
         # masks follow the actor slots
         assert int(g.edges["mask"].sum()) == 2 * int(valid.sum()) + 2 * n_v + 4 * (n_v - 1)

@@ -32,7 +32,7 @@ def test_rollout_jit_equals_eager():
 def test_second_scenario_does_not_recompile():
     a, b = traffic_scenario(2), traffic_scenario(3)
     stgjax.plan(a, SMALL)
-    compiled = planner._batched(SMALL, (jax.local_devices()[0],), "map")
+    compiled = planner._single_device(SMALL)
     before = compiled._cache_size()
     stgjax.plan(b, SMALL)
     stgjax.plan(b.replace(meta=(("density", "high"),)), SMALL)  # host metadata is stripped
@@ -146,7 +146,7 @@ def test_drive_replans_along_a_longer_recording():
     )
     speed = np.stack([14 + 0 * t, 20 + 0 * t], 1)
     task = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], actors, speed, horizon=120)
-    d = planner.drive(task, SMALL, execute=10, replan_iters=3)
+    d = stgjax.drive(task, SMALL, execute=10, replan_iters=3)
     steps = d.positions.shape[0] - 1
     assert steps == 80 and d.feasible.shape == (8,)  # windows at k = 0, 10, ..., 70
     executed = task.replace(

@@ -6,13 +6,14 @@ import sys
 import time
 from pathlib import Path
 
+import chex
 import jax
 import numpy as np
 import pytest
 
 import stgjax
 from stgjax import frenet, scenarios
-from stgjax.scenarios import networks, simulate
+from stgjax.scenarios import convert, networks, simulate
 
 pytestmark = pytest.mark.slow  # real SUMO runs
 
@@ -41,8 +42,11 @@ def test_actor_counts_fall_in_range(cache, density):
 
 def test_shapes_masks_and_contract(medium):
     n, a = 6, 24
-    assert medium.ego.shape == (n, 4) and medium.actors.shape == (n, 51, a, 2)
-    assert medium.actor_valid.dtype == bool and medium.sl2015.shape == (n, 51, 2)
+    chex.assert_shape(medium.ego, (n, 4))
+    chex.assert_shape(
+        [medium.actors, medium.actor_valid, medium.sl2015], [(n, 51, a, 2), (n, 51, a), (n, 51, 2)]
+    )
+    chex.assert_type([medium.actor_valid, medium.ego], [bool, np.float32])
     counts = actor_counts(medium)
     assert np.all((counts >= 10) & (counts <= 14))
     valid = np.asarray(medium.actor_valid)
@@ -85,7 +89,7 @@ def highway_raw(cache, seed=5):
 
 def test_frenet_matches_sumo_lane_position_and_bumper_shift(cache):
     net, raw = highway_raw(cache)
-    arrays = scenarios._to_frenet_arrays(raw, net, 24)
+    arrays = convert.to_frenet_arrays(raw, net, 24)
     n_straight = 0
     for i, r in enumerate(raw):
         length = r["ego_size"][0]
@@ -127,8 +131,8 @@ def test_curved_network_actors_lie_on_their_lanes(tmp_path):
     job = simulate.Job(str(net), ("c",), 2500.0, 1, 24, 3, 2, 24, networks.sumo_binary("sumo"))
     raw = simulate.run(job)["scenarios"]
     assert raw
-    arrays = scenarios._to_frenet_arrays(raw, str(net), 24)
-    batch = scenarios._assemble(arrays, [{}] * len(raw))
+    arrays = convert.to_frenet_arrays(raw, str(net), 24)
+    batch = convert.assemble(arrays, [{}] * len(raw))
     import sumolib
 
     lane_shapes = [
@@ -162,7 +166,7 @@ def test_corrupt_and_truncated_cache_files_are_regenerated(cache, medium):
     files[0].write_bytes(b"garbage")
     again = scenarios.traffic("medium", 6, seed=3, cache_path=cache, progress=False)
     np.testing.assert_array_equal(again.ego, medium.ego)
-    assert not list((Path(cache) / "traffic").glob("*.part"))
+    assert not list((Path(cache) / "traffic").glob("*.part*"))
 
 
 def test_cli_inspect_and_generate(cache):
@@ -259,7 +263,7 @@ def test_concurrent_generate_leaves_one_set_of_chunks(tmp_path):
     chunks = sorted((tmp_path / "traffic").glob("*.npz"))
     assert len(chunks) == 1, chunks
     assert len(list((tmp_path / "networks").glob("*.net.xml"))) == 1
-    assert not list(tmp_path.rglob("*.part"))
+    assert not list(tmp_path.rglob("*.part*"))
     assert scenarios.inspect(tmp_path)["low"]["n"] == 25  # one SUMO run's chunk, counted once
 
 

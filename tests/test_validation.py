@@ -37,6 +37,7 @@ def make(**kw):
         (dict(ego=[0.0, 0.0, -1.0, 0.0]), "speed"),
         (dict(ego=[0.0, 6.5, 20.0, 0.0]), "off the road"),  # lanes -3.2..3.2, 1.6 m each side
         (dict(reference_path=np.zeros((0, 2))), "reference_path"),
+        (dict(dt=0.0), "dt"),
         (dict(reference_path=np.zeros((1, 2))), "reference_path"),
     ],
 )
@@ -203,3 +204,12 @@ def test_viz_leaves_the_matplotlib_backend_alone():
     code = "import stgjax.viz, matplotlib; print(matplotlib.get_backend())"
     out = _cli("-c", code, env=env)
     assert out.returncode == 0 and out.stdout.strip() == "svg", out.stdout + out.stderr
+
+
+def test_scenario_time_step_must_match_the_config():
+    sc = make(dt=0.2)
+    assert float(sc.dt) == pytest.approx(0.2)
+    with pytest.raises(ValueError, match=r"Scenario.dt=0.2 s but PlannerConfig.dt=0.1 s"):
+        stgjax.plan(sc, stgjax.PlannerConfig())
+    with pytest.raises(ValueError, match="dt"):
+        stgjax.plan_batch(stgjax.stack([make(), sc]), stgjax.PlannerConfig())

@@ -26,7 +26,8 @@ import jax
 import jax.numpy as jnp
 
 from stgjax import metrics, potentials
-from stgjax.types import PlannerConfig, Scenario
+from stgjax.config import PlannerConfig
+from stgjax.types import Scenario
 
 TIE_BREAK = 1e-4
 
@@ -148,6 +149,7 @@ def candidates(scenario: Scenario, cfg: PlannerConfig, mfp: MFPConfig = MFPConfi
     return positions, ok, jnp.stack([dd, vv, tt], -1)
 
 
+@jax.named_scope("frenet_plan")
 def frenet_plan(
     scenario: Scenario, cfg: PlannerConfig | None = None, mfp: MFPConfig = MFPConfig()
 ) -> MFPPlan:

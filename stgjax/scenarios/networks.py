@@ -20,6 +20,8 @@ from xml.etree import ElementTree
 import sumo
 import sumolib
 
+from stgjax import atomic
+
 SPEED_LIMIT = 80 / 3.6  # m/s
 LANE_WIDTH = 3.2  # m
 HIGHWAY_LENGTH = 1500.0  # m
@@ -64,11 +66,8 @@ def _build(name: str, nodes: str, edges: str, connections: str, cache_dir: Path)
         result = subprocess.run(cmd, capture_output=True, text=True)
         if result.returncode != 0:
             raise RuntimeError(f"netconvert failed for {name}: {result.stderr.strip()}")
-        fd, partial = tempfile.mkstemp(dir=out.parent, suffix=".part")
-        os.close(fd)
-        os.replace(tmp / "out.net.xml", partial)
-        os.chmod(partial, 0o644)  # mkstemp makes 0600 files
-        os.replace(partial, out)
+        with atomic.replacing(out) as partial:
+            os.replace(tmp / "out.net.xml", partial)
     return out
 
 

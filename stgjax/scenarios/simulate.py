@@ -378,18 +378,17 @@ def _exit_with_parent(period: float = 0.5) -> None:
 
 def main(argv: list[str]) -> int:
     """``simulate.py JOB.json OUT.pkl``: run one job (a ``Job`` or a
-    ``TaskJob``), write its result atomically."""
+    ``TaskJob``), write its result to OUT.pkl."""
     _exit_with_parent()
     spec = json.loads(Path(argv[0]).read_text())
     if "actors" in spec:
         result = run_task(TaskJob.from_dict(spec))
     else:
         result = run(Job(**{k: tuple(v) if k == "route" else v for k, v in spec.items()}))
-    out = Path(argv[1])
-    fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".part")
-    with os.fdopen(fd, "wb") as f:
+    # the parent reads the result only after this process exits cleanly, so a
+    # crash half-way through the write is seen as a failed run
+    with open(argv[1], "wb") as f:
         pickle.dump(result, f)
-    os.replace(tmp, out)
     if result["error"]:
         print(result["error"], file=sys.stderr)
         return 1

@@ -19,6 +19,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import os
 import pickle
 import subprocess
 import sys
@@ -29,7 +30,17 @@ from pathlib import Path
 import numpy as np
 
 from stgjax.scenarios import networks, simulate
+from stgjax.scenarios.cache import (
+    CACHE_VERSION,
+    cache_dir,
+    checksum,
+    load_chunk,
+    network_folder,
+    save_chunk,
+)
 from stgjax.scenarios.simulate import Vehicle
+from stgjax.scenarios.traffic import terminate_as_exit
+from stgjax.types import DEFAULT_MAX_ACTORS
 
 TASK_VERSION = 1
 MAX_POINTS = 128  # reference-path vertices
@@ -167,6 +178,7 @@ def _simulate(job: simulate.TaskJob) -> dict:
             [sys.executable, simulate.__file__, str(spec), str(out)],
             capture_output=True,
             text=True,
+            env=dict(os.environ, TMPDIR=tmp),  # its files go when ours do
         )
         if proc.returncode != 0 or not out.exists():
             raise RuntimeError(f"SUMO failed on the task (exit {proc.returncode}): {proc.stderr}")
@@ -176,8 +188,6 @@ def _simulate(job: simulate.TaskJob) -> dict:
 
 def _record(task: Task, duration: float, cache: bool, root: Path, net: Path) -> dict:
     """The task's Cartesian recording (from the cache or SUMO) on ``net``."""
-    from stgjax import scenarios
-
     steps = int(round(duration / simulate.STEP))
     spec = dict(
         version=TASK_VERSION, task=dataclasses.asdict(dataclasses.replace(task, network=None)),
@@ -185,10 +195,10 @@ def _record(task: Task, duration: float, cache: bool, root: Path, net: Path) -> 
     )  # fmt: skip
     key = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:20]
     path = root / "tasks" / f"{task.name}-{key}.npz"
-    arrays = scenarios._load_chunk(path, key) if cache else None
+    arrays = load_chunk(path, key) if cache else None
     if arrays is None:
         job = simulate.TaskJob(str(net), task.actors, task.ego, steps, networks.sumo_binary("sumo"))
-        with scenarios._terminate_as_exit():
+        with terminate_as_exit():
             result = _simulate(job)
         if result["error"]:
             raise RuntimeError(f"SUMO failed on the {task.name} task: {result['error']}")
@@ -201,11 +211,11 @@ def _record(task: Task, duration: float, cache: bool, root: Path, net: Path) -> 
             ego_xy=result["ego"]["centre"],
             ego_speed=result["ego"]["speed"],
             key=np.asarray(key),
-            version=np.asarray(scenarios.CACHE_VERSION),
+            version=np.asarray(CACHE_VERSION),
         )
-        arrays["checksum"] = np.asarray(scenarios._checksum(arrays))
+        arrays["checksum"] = np.asarray(checksum(arrays))
         if cache:
-            scenarios._atomic_savez(path, arrays)
+            save_chunk(path, arrays)
     return arrays
 
 
@@ -215,7 +225,7 @@ def build(
     *,
     cache: bool = True,
     cache_path: str | Path | None = None,
-    max_actors: int = 24,
+    max_actors: int = DEFAULT_MAX_ACTORS,
 ):
     """A scripted task as one ``Scenario`` covering ``duration`` seconds.
 
@@ -229,16 +239,15 @@ def build(
     import jax
     import jax.numpy as jnp
 
-    from stgjax import frenet, types
+    from stgjax import builders, frenet, types
 
     if not duration > simulate.HORIZON * simulate.STEP:
         raise ValueError(
             f"duration={duration} s must exceed the 5 s horizon to drive the task in closed loop"
         )
-    from stgjax import scenarios
 
-    root = scenarios.cache_dir(cache_path)
-    with scenarios._network_folder(root, cache) as net_root:
+    root = cache_dir(cache_path)
+    with network_folder(root, cache) as net_root:
         net_file = task.network(net_root)
         arrays = _record(task, duration, cache, root, net_file)
         net = _net_with_internal(str(net_file))
@@ -249,7 +258,7 @@ def build(
     sl2015 = np.asarray(to_frenet(jnp.asarray(arrays["ego_xy"]), path))
     width = net.getLane(task.before[0]).getWidth()
     ego = [sl2015[0, 0], sl2015[0, 1], task.ego.speed, 0.0]
-    return types.make_scenario(
+    return builders.make_scenario(
         ego,
         actors,
         arrays["actor_speed"],
@@ -262,6 +271,7 @@ def build(
         reference_path=path,
         sl2015=sl2015,
         horizon=actors.shape[0] - 1,
+        dt=simulate.STEP,
         max_actors=max_actors,
         meta=dict(task=task.name, actors=tuple(v.id for v in task.actors), net_file=str(net_file)),
     )

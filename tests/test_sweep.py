@@ -1,0 +1,64 @@
+"""Static structure and traced numbers: sweeps in one compiled call, gradients
+with respect to a constant through ``replan``."""
+
+import jax
+import numpy as np
+import pytest
+from conftest import SMALL, traffic_scenario
+
+import stgjax
+from stgjax import config, parallel
+
+CFG = SMALL.replace(iters=5)
+
+
+def test_numbers_round_trip_and_static_ignores_them():
+    cfg = CFG.with_numbers({"potential.b1": 50.0, "comfort": 2e-3, "optimiser.learning_rate": 1e-3})
+    assert cfg.potential.b1 == 50.0 and cfg.comfort == 2e-3
+    assert cfg.optimiser.learning_rate == 1e-3 and cfg.optimiser.iters == CFG.optimiser.iters
+    assert cfg.static() == CFG.static() and hash(cfg.static()) == hash(CFG.static())
+    assert set(cfg.numbers()) == set(config.NUMBERS)
+    assert cfg.static().with_numbers(cfg.numbers()) == cfg
+    with pytest.raises(ValueError, match="not numbers"):
+        CFG.with_numbers({"horizon": 40})
+    with pytest.raises(ValueError, match="PotentialConfig.b1"):
+        CFG.with_numbers({"potential.b1": np.array([1.0, -1.0])})
+
+
+def test_a_sweep_of_eight_values_is_one_compiled_call_and_equals_a_loop():
+    sc = traffic_scenario(3)
+    batch = stgjax.stack([sc] * 8)
+    b1 = np.linspace(25.0, 200.0, 8).astype(np.float32)
+    fn = parallel._batched(CFG.static(), (jax.local_devices()[0],), "map")
+    before = fn._cache_size()
+    sweep = stgjax.plan_batch(batch, CFG.with_numbers({"potential.b1": b1}), devices=1)
+    again = stgjax.plan_batch(batch, CFG.with_numbers({"potential.b1": 2 * b1}), devices=1)
+    assert fn._cache_size() - before <= 1  # both sweeps: one compilation
+    assert not np.array_equal(np.asarray(sweep.loss), np.asarray(again.loss))
+    assert len(set(np.asarray(sweep.loss).tolist())) > 1  # the values did reach the planner
+    for i in (0, 5):
+        one = stgjax.plan(sc, CFG.with_numbers({"potential.b1": float(b1[i])}))
+        np.testing.assert_array_equal(one.positions, sweep.positions[i])
+
+
+def test_a_number_of_the_wrong_shape_is_named():
+    batch = stgjax.stack([traffic_scenario(3)] * 2)
+    with pytest.raises(ValueError, match="potential.b1 has shape"):
+        stgjax.plan_batch(batch, CFG.with_numbers({"potential.b1": np.ones(3)}))
+
+
+def test_gradient_with_respect_to_a_constant_through_replan_matches_finite_differences():
+    sc = traffic_scenario(3)
+    cfg = SMALL.replace(iters=3)
+    params, opt_state = stgjax.init(sc, cfg, jax.random.key(0))
+
+    def u_total(c1):
+        new = cfg.with_numbers({"potential.c1": c1})
+        return stgjax.replan(sc, new, params, opt_state, differentiable=True).loss
+
+    grad = float(jax.grad(u_total)(1.0))
+    eps = 3e-3
+    fd = float((u_total(1.0 + eps) - u_total(1.0 - eps)) / (2 * eps))
+    assert np.isfinite(grad) and grad != 0.0
+    assert grad == pytest.approx(fd, rel=1e-3)
+
