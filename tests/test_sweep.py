@@ -61,4 +61,3 @@ def test_gradient_with_respect_to_a_constant_through_replan_matches_finite_diffe
     fd = float((u_total(1.0 + eps) - u_total(1.0 - eps)) / (2 * eps))
     assert np.isfinite(grad) and grad != 0.0
     assert grad == pytest.approx(fd, rel=1e-3)
-

@@ -1,7 +1,7 @@
 """Real SUMO scenarios: driving through traffic (paper §IV-A) on any SUMO network
 (``traffic``), and the merging and exit tasks (``merge()``, ``exit_ramp()``).
 
-Modules: ``traffic`` (generation in SUMO processes), ``tasks`` (the scripted
+Modules: ``generate`` (``traffic``: generation in SUMO processes), ``tasks`` (the scripted
 FSPS tasks), ``simulate`` (one libsumo run per process), ``networks`` (SUMO
 networks built with netconvert), ``convert`` (recordings -> Frenet
 ``Scenario``), ``cache`` (versioned, atomic, checked cache files) and
@@ -11,8 +11,8 @@ networks built with netconvert), ``convert`` (recordings -> Frenet
 from stgjax.scenarios import networks
 from stgjax.scenarios.cache import CACHE_VERSION, cache_dir
 from stgjax.scenarios.describe import inspect
+from stgjax.scenarios.generate import CHUNK, DENSITIES, traffic
 from stgjax.scenarios.tasks import exit_ramp, merge
-from stgjax.scenarios.traffic import CHUNK, DENSITIES, traffic
 
 __all__ = [
     "CACHE_VERSION",

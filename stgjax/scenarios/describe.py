@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from stgjax.scenarios.cache import CACHE_VERSION, cache_dir, read_chunk
-from stgjax.scenarios.traffic import DENSITIES
+from stgjax.scenarios.generate import DENSITIES
 
 
 def inspect(cache_path: str | Path | None = None) -> dict[str, Any]:

@@ -26,7 +26,7 @@ STEP = 0.1  # s, SUMO step = planner dt
 HORIZON = 50  # steps
 LATERAL_RESOLUTION = 0.8  # m, SL2015 sublane width
 AROUND = 75.0  # m, "around the ego": centre distance at some step of the horizon
-WARMUP = 40.0  # s before the first scenario (the road starts filled, see _routes_xml)
+WARMUP = 40.0  # s before the first scenario (the road starts filled, see routes_xml)
 PER_WINDOW = 4  # scenarios cut from one 5 s window, egos >= 2 AROUND apart
 
 VTYPES = """
@@ -56,7 +56,7 @@ class Job:
     sumo: str = "sumo"  # path of the sumo binary
 
 
-def _routes_xml(job: Job, route_length: float) -> str:
+def routes_xml(job: Job, route_length: float) -> str:
     edges = " ".join(job.route)
     # vehicles on the road at t = 0 at the flow's density (about 20 m/s)
     fill = int(job.vehs_per_hour / 3600 * route_length / 20.0)
@@ -69,7 +69,7 @@ def _routes_xml(job: Job, route_length: float) -> str:
 </routes>"""
 
 
-def _sumo_args(
+def sumo_args(
     sumo: str, net_file: str, routes: Path, end: float, seed: int | None = None
 ) -> list[str]:
     """The command line of every simulation here: SL2015 sublanes, 0.1 s steps."""
@@ -109,8 +109,8 @@ def _run(job: Job) -> list[dict]:
     duration = WARMUP + windows * 6.0 + HORIZON * STEP
     with tempfile.TemporaryDirectory() as tmp:
         routes = Path(tmp) / "r.rou.xml"
-        routes.write_text(_routes_xml(job, route_length))
-        libsumo.start(_sumo_args(job.sumo, job.net_file, routes, duration, seed=job.seed))
+        routes.write_text(routes_xml(job, route_length))
+        libsumo.start(sumo_args(job.sumo, job.net_file, routes, duration, seed=job.seed))
         try:
             tracks = _record(libsumo, int(round(duration / STEP)))
         finally:
@@ -326,7 +326,7 @@ def _task_pass(job: TaskJob, vehicles: list[Vehicle], ego_id: str | None) -> dic
     with tempfile.TemporaryDirectory() as tmp:
         routes = Path(tmp) / "t.rou.xml"
         routes.write_text(_task_routes(vehicles, ego_id))
-        libsumo.start(_sumo_args(job.sumo, job.net_file, routes, (job.steps + 2) * STEP))
+        libsumo.start(sumo_args(job.sumo, job.net_file, routes, (job.steps + 2) * STEP))
         try:
             libsumo.simulationStep()  # inserts everyone at their start
             for v in vehicles:

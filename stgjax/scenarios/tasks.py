@@ -38,8 +38,8 @@ from stgjax.scenarios.cache import (
     network_folder,
     save_chunk,
 )
+from stgjax.scenarios.generate import terminate_as_exit
 from stgjax.scenarios.simulate import Vehicle
-from stgjax.scenarios.traffic import terminate_as_exit
 from stgjax.types import DEFAULT_MAX_ACTORS
 
 TASK_VERSION = 1

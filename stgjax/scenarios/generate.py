@@ -86,6 +86,19 @@ def _chunk_seed(seed: int, density: str, chunk: int) -> int:
     return int.from_bytes(digest[:4], "little") % (2**31 - 1)
 
 
+def job(
+    net: str,
+    route: tuple[str, ...],
+    density: str,
+    sumo_seed: int,
+    max_actors: int = DEFAULT_MAX_ACTORS,
+) -> simulate.Job:
+    """The SUMO run of one chunk (``cosim`` replays it from a scenario's meta)."""
+    lo, hi, flow = DENSITIES[density]
+    sumo = networks.sumo_binary("sumo")
+    return simulate.Job(net, route, flow, lo, hi, CHUNK, sumo_seed, max_actors, sumo)
+
+
 def _check_density(density: str) -> None:
     if density not in DENSITIES:
         raise ValueError(f"density={density!r}: use one of {sorted(DENSITIES)}")
@@ -158,10 +171,8 @@ class _Run:
     chunk_path: Callable[[int], tuple[Path, str]]  # chunk index -> (file, key)
 
     def job(self, c: int) -> simulate.Job:
-        lo, hi, flow = DENSITIES[self.density]
         seed = _chunk_seed(self.seed, self.density, c)
-        sumo = networks.sumo_binary("sumo")
-        return simulate.Job(self.net, self.route, flow, lo, hi, CHUNK, seed, self.max_actors, sumo)
+        return job(self.net, self.route, self.density, seed, self.max_actors)
 
 
 def _traffic(density, n, seed, net, root, cache, workers, progress, max_actors):

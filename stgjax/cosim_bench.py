@@ -1,0 +1,347 @@
+"""``python -m stgjax.cosim_bench``: the closed-loop benchmark in SUMO with reactive traffic.
+
+For each density, the first ``--n`` scenarios of ``scenarios.traffic`` (seed
+``--seed``) are driven for ``--duration`` seconds by STG, MFP and SUMO's own
+SL2015 ego (``cosim.run``), in parallel worker processes (one libsumo per
+process). Each run's scores are written to ``OUT/runs/`` as soon as it ends
+(atomically), so a crash loses only its own run and a second invocation
+resumes where the first stopped. Writes ``OUT/closed_loop.json``,
+``OUT/closed_loop.md``, box plots and one animated GIF of an STG run per
+density.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import dataclasses
+import json
+import multiprocessing
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from stgjax import atomic
+
+PLANNERS = ("STG", "MFP", "SL2015")
+COLUMNS = (  # (metric, header, digits); nuPlan's name in brackets where it means the same
+    ("collision_sumo", "collisions (SUMO)", None),
+    ("collision", "collisions (rectangles) [no_ego_at_fault_collisions]", None),
+    ("ttc_min", "min TTC [s]", 2),
+    ("time_ttc_below_1_5_s", "time TTC < 1.5 s [s] [time_to_collision_within_bound]", 2),
+    ("time_in_safety_gap", "time in a lead's safety gap [s]", 2),
+    ("progress", "progress [m] [ego_progress_along_expert_route]", 1),
+    ("discomfort", "discomfort [m/s³]", 2),
+    ("max_accel_long", "max accel long [m/s²] [ego_is_comfortable]", 2),
+    ("max_jerk", "max jerk [m/s³]", 1),
+    ("lane_offset", "lane offset [m]", 2),
+    ("lane_changes", "lane changes", 1),
+    ("fallbacks", "fallback plans", 1),
+    ("conflicts", "prediction conflicts", 1),
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    density: str
+    index: int
+    planner: str
+    seed: int
+    n: int
+    duration: float
+    execute: int
+    replan_iters: int
+    cache: str | None
+
+    @property
+    def name(self) -> str:
+        return f"{self.density}-{self.index:03d}-{self.planner}"
+
+
+def _init_worker() -> None:
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    import jax
+
+    jax.config.update("jax_platforms", "cpu")
+
+
+def _one(job: Job, out: str, keep_trajectory: bool) -> dict:
+    """Runs one closed-loop job in a worker; its JSON lands in OUT/runs."""
+    import stgjax
+    from stgjax import cosim
+
+    t0 = time.perf_counter()
+    try:
+        batch = stgjax.scenarios.traffic(
+            job.density, job.n, seed=job.seed, cache_path=job.cache, progress=False
+        )
+        scenario = stgjax.index(batch, job.index)
+        cc = cosim.CosimConfig(job.duration, job.execute, job.replan_iters)
+        r = cosim.run(scenario, job.planner, cc=cc)
+        result = dict(dataclasses.asdict(job), **cosim.score(r, scenario), ended=r.ended)
+        result["replan_ms_median"] = float(np.median(r.replan_ms)) if r.replan_ms.size else None
+        if keep_trajectory:
+            result["trajectory"] = dict(
+                positions=r.positions.tolist(),
+                actors=np.where(np.isfinite(r.actors), r.actors, None).tolist(),
+                actor_size=r.actor_size.tolist(),
+            )
+        result["error"] = None
+    except Exception as err:  # one failed run is reported, the others go on
+        result = dict(dataclasses.asdict(job), error=f"{type(err).__name__}: {err}")
+    result["wall_s"] = time.perf_counter() - t0
+    atomic.write_text(Path(out) / "runs" / f"{job.name}.json", json.dumps(result))
+    return result
+
+
+def summarize(results: list[dict]) -> dict:
+    """Per density and planner: runs, failed runs, medians (collision counts summed)."""
+    table: dict = {}
+    for r in results:
+        row = table.setdefault(r["density"], {}).setdefault(r["planner"], {"runs": 0, "errors": 0})
+        row["runs"] += 1
+        if r.get("error"):
+            row["errors"] += 1
+    for density, per in table.items():
+        for planner, row in per.items():
+            ok = [
+                r for r in results
+                if r["density"] == density and r["planner"] == planner and not r.get("error")
+            ]  # fmt: skip
+            for metric, _, _ in COLUMNS:
+                values = np.asarray([r[metric] for r in ok], float)
+                if metric.startswith("collision"):
+                    row[metric] = int(values.sum())
+                else:
+                    row[metric] = float(np.median(values)) if values.size else None
+            row["driven_s"] = float(np.median([r["driven_s"] for r in ok])) if ok else None
+    return table
+
+
+def markdown(summary: dict, header: str) -> str:
+    cols = " | ".join(h for _, h, _ in COLUMNS)
+    lines = [header, "", f"| density | planner | runs | driven [s] | {cols} |",
+             "|" + "---|" * (4 + len(COLUMNS))]  # fmt: skip
+    for density, per in summary.items():
+        for planner in PLANNERS:
+            row = per.get(planner)
+            if row is None:
+                continue
+            cells = []
+            for metric, _, digits in COLUMNS:
+                x = row.get(metric)
+                cells.append(
+                    "-" if x is None else (f"{x}" if digits is None else f"{x:.{digits}f}")
+                )
+            runs = f"{row['runs'] - row['errors']}/{row['runs']}"
+            driven = "-" if row.get("driven_s") is None else f"{row['driven_s']:.1f}"
+            lines.append(
+                f"| {density} | {planner} | {runs} | {driven} | " + " | ".join(cells) + " |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def animate(result: dict, scenario, path: Path, every: int = 2) -> Path:
+    """A GIF of one run: the ego and the actors as rectangles, in Cartesian."""
+    import jax.numpy as jnp
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.patches import Rectangle
+
+    from stgjax import frenet
+
+    traj = result["trajectory"]
+    pos = np.asarray(traj["positions"], float)
+    actors = np.asarray(traj["actors"], dtype=float)
+    size = np.asarray(traj["actor_size"], float).reshape(-1, 2)
+    path_ = scenario.reference_path
+    to_xy = lambda sd: np.asarray(frenet.to_cartesian(jnp.asarray(sd, jnp.float32), path_))  # noqa: E731
+    ego_xy = to_xy(pos)
+    fig, ax = plt.subplots(figsize=(9, 2.6))
+    centres = np.asarray(scenario.lane_centers)[np.asarray(scenario.lane_valid)]
+    half = float(scenario.lane_width) / 2
+    ego_len, ego_w = (float(x) for x in np.asarray(scenario.ego_size))
+
+    def frame(k):
+        ax.clear()
+        x0 = ego_xy[k, 0]
+        for c in (*(centres - half), centres.max() + half):
+            line = to_xy(
+                np.stack([np.linspace(pos[k, 0] - 80, pos[k, 0] + 80, 2), np.full(2, c)], -1)
+            )
+            ax.plot(line[:, 0], line[:, 1], color="0.6", lw=0.8)
+        ax.add_patch(
+            Rectangle(ego_xy[k] - [ego_len / 2, ego_w / 2], ego_len, ego_w, color="tab:blue")
+        )
+        ok = np.isfinite(actors[k, :, 0])
+        if ok.any():
+            xy = to_xy(np.nan_to_num(actors[k]))
+            for a in np.flatnonzero(ok):
+                ax.add_patch(Rectangle(xy[a] - size[a] / 2, size[a, 0], size[a, 1], color="0.4"))
+        ax.set_xlim(x0 - 60, x0 + 80)
+        ax.set_ylim(ego_xy[k, 1] - 10, ego_xy[k, 1] + 10)
+        ax.set_aspect(2.0)
+        ax.set_title(f"{result['planner']} in closed loop, {result['density']} #{result['index']}, "
+                     f"t = {k * 0.1:.1f} s (y x2)")  # fmt: skip
+
+    anim = FuncAnimation(fig, frame, frames=range(0, len(pos), every))
+    with atomic.replacing(path) as tmp:
+        anim.save(tmp, writer=PillowWriter(fps=10))
+    plt.close(fig)
+    return path
+
+
+def benchmark(args: argparse.Namespace) -> dict:
+    """Runs every job (resuming from OUT/runs), then writes the report."""
+    import stgjax
+    from stgjax import viz
+
+    out = Path(args.out)
+    t_start = time.perf_counter()
+    densities = [d.strip() for d in args.densities.split(",") if d.strip()]
+    for d in densities:  # SUMO recordings first, in this process: workers read the cache
+        stgjax.scenarios.traffic(d, args.n, seed=args.seed, cache_path=args.cache)
+    jobs = [
+        Job(d, i, p, args.seed, args.n, args.duration, args.execute, args.replan_iters, args.cache)
+        for d in densities for i in range(args.n) for p in PLANNERS
+    ]  # fmt: skip
+    done: dict[str, dict] = {}
+    for j in jobs:
+        f = out / "runs" / f"{j.name}.json"
+        if f.exists():
+            try:
+                done[j.name] = json.loads(f.read_text())
+            except json.JSONDecodeError:
+                pass
+    todo = [j for j in jobs if j.name not in done]
+    print(
+        f"{len(jobs)} runs ({len(done)} already in {out / 'runs'}), {args.workers} workers",
+        flush=True,
+    )
+    animated = {d: f"{d}-000-STG" for d in densities}
+    ctx = multiprocessing.get_context("spawn")
+    tries = 0
+    while todo and tries < 2:  # a worker that dies takes its pool down: start another once
+        tries += 1
+        try:
+            with cf.ProcessPoolExecutor(
+                args.workers, mp_context=ctx, initializer=_init_worker
+            ) as pool:
+                futures = {
+                    pool.submit(_one, j, str(out), j.name in animated.values()): j for j in todo
+                }
+                for fut in cf.as_completed(futures):
+                    r = fut.result()
+                    done[r["density"] + f"-{r['index']:03d}-" + r["planner"]] = r
+                    status = (
+                        r["error"] or f"progress {r['progress']:.0f} m, collision {r['collision']}"
+                    )
+                    print(
+                        f"[{time.perf_counter() - t_start:6.1f} s] {futures[fut].name}: {status}",
+                        flush=True,
+                    )
+        except cf.process.BrokenProcessPool as err:
+            print(f"a worker died ({err}); restarting the pool for the remaining runs", flush=True)
+        todo = [j for j in jobs if j.name not in done]
+    for j in todo:  # still missing after a restart: reported, not lost silently
+        done[j.name] = dict(dataclasses.asdict(j), error="the worker running it died")
+    results = [done[j.name] for j in jobs]
+    summary = summarize(results)
+    wall = time.perf_counter() - t_start
+    header = (
+        f"# Closed loop in SUMO\n\n{len(densities)} densities x {args.n} scenarios (seed "
+        f"{args.seed}) x {args.duration:g} s, replanning every {args.execute} steps "
+        f"({args.replan_iters} warm STG steps); {args.workers} worker processes; wall "
+        f"{wall:.0f} s. Medians per run; collisions are counted over the runs. Actors "
+        "are predicted at constant velocity along the path."
+    )
+    atomic.write_text(out / "closed_loop.md", markdown(summary, header))
+    slim = [{k: v for k, v in r.items() if k != "trajectory"} for r in results]
+    report = {"config": vars(args), "wall_s": wall, "summary": summary, "runs": slim}
+    atomic.write_text(out / "closed_loop.json", json.dumps(report, indent=1))
+    if not args.no_figures:
+        values = {
+            d: {
+                p: {
+                    m: np.asarray([r[m] for r in results if r["density"] == d
+                                   and r["planner"] == p and not r.get("error")], float)
+                    for m in ("progress", "discomfort", "time_in_safety_gap")
+                }
+                for p in PLANNERS
+            }
+            for d in densities
+        }  # fmt: skip
+        viz.save(
+            viz.box_plots(
+                values,
+                metrics=(
+                    ("progress", "Progress [m]"),
+                    ("discomfort", "Discomfort [m/s³]"),
+                    ("time_in_safety_gap", "Time in a lead's safety gap [s]"),
+                ),
+            ),
+            out / "closed_loop_boxplots.png",
+        )
+        for d, name in animated.items():
+            r = done.get(name)
+            if r and not r.get("error") and "trajectory" in r:
+                batch = stgjax.scenarios.traffic(d, args.n, seed=args.seed, cache_path=args.cache)
+                animate(r, stgjax.index(batch, 0), out / f"closed_loop_{d}.gif")
+    print(markdown(summary, header))
+    print(
+        f"wrote {out / 'closed_loop.md'}, {out / 'closed_loop.json'} and the figures; {wall:.0f} s"
+    )
+    return report
+
+
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    from stgjax.scenarios import DENSITIES
+
+    ap = argparse.ArgumentParser(
+        prog="python -m stgjax.cosim_bench",
+        description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    ap.add_argument("--densities", default="low,medium,high", help="comma list")
+    ap.add_argument("--n", type=int, default=20, help="scenarios per density")
+    ap.add_argument("--seed", type=int, default=0, help="scenario seed")
+    ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run")
+    ap.add_argument("--execute", type=int, default=5, help="plan steps executed per replan")
+    ap.add_argument("--replan-iters", type=int, default=5, help="warm STG optimiser steps")
+    ap.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 2), help="processes")
+    ap.add_argument("--out", default="results/closed_loop", help="report folder")
+    ap.add_argument(
+        "--cache", default=None, help="scenario cache (None: $STGJAX_CACHE or ~/.cache/stgjax)"
+    )
+    ap.add_argument("--no-figures", action="store_true", help="skip the box plots and GIFs")
+    args = ap.parse_args(argv)
+    for d in args.densities.split(","):
+        if d.strip() and d.strip() not in DENSITIES:
+            ap.error(f"--densities: unknown density {d!r}; use {', '.join(DENSITIES)}")
+    for flag in ("n", "execute", "replan_iters", "workers"):
+        if getattr(args, flag) <= 0:
+            ap.error(f"--{flag.replace('_', '-')} must be positive")
+    if not args.duration > 0:
+        ap.error("--duration must be positive")
+    if args.execute > 50:
+        ap.error("--execute must be at most the horizon (50 steps)")
+    try:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        with atomic.replacing(Path(args.out) / ".write-test"):
+            pass
+    except OSError as err:
+        ap.error(f"--out: cannot write to {args.out} ({err.strerror}); pass a writable folder")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    benchmark(parse(argv))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
