@@ -8,10 +8,13 @@ Static structure and traced numbers: the fields in ``NUMBERS`` (the potential
 constants, the tolerances, the learning rate, clip norm and convergence
 tolerance, the comfort and path weights) never change the program. The planner
 passes them as traced arguments (``PlannerConfig.numbers``) and compiles on
-the rest (``PlannerConfig.static``), so configs that differ only in numbers
-share one compiled function, a number may be an array with one value per
-scenario of a batch (a sweep in one call), and ``jax.grad`` of a plan metric
-with respect to a number works through ``replan(..., differentiable=True)``.
+the rest (``PlannerConfig.static``) once any number is an array or a tracer
+(``planner.split``; plain Python numbers stay compile-time constants, so the
+default program is unchanged to the bit): a number may then hold one value
+per scenario of a batch (a sweep in one compiled call), configs that differ
+only in such numbers share one compiled function, and ``jax.grad`` of a plan
+metric with respect to a number works through ``replan(...,
+differentiable=True)``.
 Values that are arrays or tracers are checked where concrete and passed
 through otherwise.
 """

@@ -18,7 +18,7 @@ scratch when a warm one is infeasible, as ``closed_loop.drive``), ``"MFP"``
 reference), or any function ``Scenario -> (N+1, 2)`` positions.
 
 One libsumo simulation per process: ``run`` refuses to start while another is
-loaded in the process. ``python -m stgjax.cosim`` runs the closed-loop
+loaded in the process. ``python -m stgjax.cosim_bench`` runs the closed-loop
 benchmark over parallel processes (``benchmark``).
 """
 

@@ -1,8 +1,9 @@
 """``python -m stgjax.cosim_bench``: the closed-loop benchmark in SUMO with reactive traffic.
 
 For each density, the first ``--n`` scenarios of ``scenarios.traffic`` (seed
-``--seed``) are driven for ``--duration`` seconds by STG, MFP and SUMO's own
-SL2015 ego (``cosim.run``), in parallel worker processes (one libsumo per
+``--seed``, the first ``--pool`` of them) whose ego has road ahead for the whole
+run (``--duration`` seconds at the speed limit, plus a horizon) are driven by
+STG, MFP and SUMO's own SL2015 ego (``cosim.run``), in parallel worker processes (one libsumo per
 process). Each run's scores are written to ``OUT/runs/`` as soon as it ends
 (atomically), so a crash loses only its own run and a second invocation
 resumes where the first stopped. Writes ``OUT/closed_loop.json``,
@@ -19,6 +20,7 @@ import json
 import multiprocessing
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -47,7 +49,7 @@ COLUMNS = (  # (metric, header, digits); nuPlan's name in brackets where it mean
 @dataclasses.dataclass(frozen=True)
 class Job:
     density: str
-    index: int
+    index: int  # in the pool of ``n`` scenarios
     planner: str
     seed: int
     n: int
@@ -95,6 +97,20 @@ def _one(job: Job, out: str, keep_trajectory: bool) -> dict:
     result["wall_s"] = time.perf_counter() - t0
     atomic.write_text(Path(out) / "runs" / f"{job.name}.json", json.dumps(result))
     return result
+
+
+def long_enough(batch, duration: float, horizon_s: float = 5.0) -> list[int]:
+    """Indices of the scenarios whose ego has road ahead for ``duration`` s
+    at the speed limit, plus one horizon."""
+    s_end = np.max(
+        np.where(
+            np.asarray(batch.reference_path.valid), np.asarray(batch.reference_path.s), -np.inf
+        ),
+        axis=1,
+    )
+    ahead = s_end - np.asarray(batch.ego[:, 0])
+    need = (duration + horizon_s) * np.asarray(batch.limits.v_max)
+    return np.flatnonzero(ahead >= need).tolist()
 
 
 def summarize(results: list[dict]) -> dict:
@@ -202,26 +218,33 @@ def benchmark(args: argparse.Namespace) -> dict:
     out = Path(args.out)
     t_start = time.perf_counter()
     densities = [d.strip() for d in args.densities.split(",") if d.strip()]
+    picked = {}
     for d in densities:  # SUMO recordings first, in this process: workers read the cache
-        stgjax.scenarios.traffic(d, args.n, seed=args.seed, cache_path=args.cache)
+        pool = stgjax.scenarios.traffic(d, args.pool, seed=args.seed, cache_path=args.cache)
+        picked[d] = long_enough(pool, args.duration)[: args.n]
+        if len(picked[d]) < args.n:
+            print(f"{d}: only {len(picked[d])} of {args.pool} scenarios have road for the run")
     jobs = [
-        Job(d, i, p, args.seed, args.n, args.duration, args.execute, args.replan_iters, args.cache)
-        for d in densities for i in range(args.n) for p in PLANNERS
+        Job(d, i, p, args.seed, args.pool, args.duration, args.execute, args.replan_iters,
+            args.cache)
+        for d in densities for i in picked[d] for p in PLANNERS
     ]  # fmt: skip
     done: dict[str, dict] = {}
     for j in jobs:
         f = out / "runs" / f"{j.name}.json"
         if f.exists():
             try:
-                done[j.name] = json.loads(f.read_text())
+                stored = json.loads(f.read_text())
             except json.JSONDecodeError:
-                pass
+                continue
+            if all(stored.get(k) == v for k, v in dataclasses.asdict(j).items()):
+                done[j.name] = stored  # the same job, finished by an earlier invocation
     todo = [j for j in jobs if j.name not in done]
     print(
         f"{len(jobs)} runs ({len(done)} already in {out / 'runs'}), {args.workers} workers",
         flush=True,
     )
-    animated = {d: f"{d}-000-STG" for d in densities}
+    animated = {d: f"{d}-{picked[d][0]:03d}-STG" for d in densities if picked[d]}
     ctx = multiprocessing.get_context("spawn")
     tries = 0
     while todo and tries < 2:  # a worker that dies takes its pool down: start another once
@@ -253,7 +276,8 @@ def benchmark(args: argparse.Namespace) -> dict:
     wall = time.perf_counter() - t_start
     header = (
         f"# Closed loop in SUMO\n\n{len(densities)} densities x {args.n} scenarios (seed "
-        f"{args.seed}) x {args.duration:g} s, replanning every {args.execute} steps "
+        f"{args.seed}; the first with road ahead for the whole run, out of {args.pool}) x "
+        f"{args.duration:g} s, replanning every {args.execute} steps "
         f"({args.replan_iters} warm STG steps); {args.workers} worker processes; wall "
         f"{wall:.0f} s. Medians per run; collisions are counted over the runs. Actors "
         "are predicted at constant velocity along the path."
@@ -288,8 +312,10 @@ def benchmark(args: argparse.Namespace) -> dict:
         for d, name in animated.items():
             r = done.get(name)
             if r and not r.get("error") and "trajectory" in r:
-                batch = stgjax.scenarios.traffic(d, args.n, seed=args.seed, cache_path=args.cache)
-                animate(r, stgjax.index(batch, 0), out / f"closed_loop_{d}.gif")
+                batch = stgjax.scenarios.traffic(
+                    d, args.pool, seed=args.seed, cache_path=args.cache
+                )
+                animate(r, stgjax.index(batch, r["index"]), out / f"closed_loop_{d}.gif")
     print(markdown(summary, header))
     print(
         f"wrote {out / 'closed_loop.md'}, {out / 'closed_loop.json'} and the figures; {wall:.0f} s"
@@ -307,6 +333,9 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     )
     ap.add_argument("--densities", default="low,medium,high", help="comma list")
     ap.add_argument("--n", type=int, default=20, help="scenarios per density")
+    ap.add_argument(
+        "--pool", type=int, default=100, help="scenarios per density to pick the --n from"
+    )
     ap.add_argument("--seed", type=int, default=0, help="scenario seed")
     ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run")
     ap.add_argument("--execute", type=int, default=5, help="plan steps executed per replan")
@@ -321,7 +350,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     for d in args.densities.split(","):
         if d.strip() and d.strip() not in DENSITIES:
             ap.error(f"--densities: unknown density {d!r}; use {', '.join(DENSITIES)}")
-    for flag in ("n", "execute", "replan_iters", "workers"):
+    for flag in ("n", "pool", "execute", "replan_iters", "workers"):
         if getattr(args, flag) <= 0:
             ap.error(f"--{flag.replace('_', '-')} must be positive")
     if not args.duration > 0:
@@ -330,7 +359,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         ap.error("--execute must be at most the horizon (50 steps)")
     try:
         Path(args.out).mkdir(parents=True, exist_ok=True)
-        with atomic.replacing(Path(args.out) / ".write-test"):
+        with tempfile.TemporaryFile(dir=args.out):
             pass
     except OSError as err:
         ap.error(f"--out: cannot write to {args.out} ({err.strerror}); pass a writable folder")

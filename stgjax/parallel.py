@@ -69,8 +69,9 @@ def plan_batch(
     A sweep in one call: the config's numbers (``config.NUMBERS``: potential
     constants, tolerances, learning rate, comfort and path weights) may hold
     one value per scenario, e.g. ``cfg.with_numbers({"potential.b1": b1})``
-    with ``b1`` of shape (n,); configs that differ only in numbers share one
-    compiled function.
+    with ``b1`` an array of shape (n,); once a number is an array all of them
+    are traced, and configs that differ only in numbers share one compiled
+    function (``planner.split``).
 
     Returns:
       ``Plan`` with a leading axis n on every leaf.
@@ -101,7 +102,7 @@ def prepare(
     batch = scenarios.replace(meta=())
     data = planner.key_data(key)
     numbers = planner.per_scenario(cfg, n)
-    static = cfg.static()
+    static = planner.split(cfg)[0]
     if jax.process_count() == 1:
         local = jax.local_devices()
         n_dev = len(local) if devices is None else devices

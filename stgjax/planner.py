@@ -362,13 +362,31 @@ def per_device(cfg: PlannerConfig, mode: Mode = "map"):
     return run
 
 
+def split(cfg: PlannerConfig) -> tuple[PlannerConfig, bool]:
+    """(what to compile on, whether the numbers are traced).
+
+    Plain Python numbers stay compile-time constants, as they always were:
+    the program, and so every plan, is the same to the bit (the rollout
+    amplifies any rounding difference). Once a number is an array (a sweep)
+    or a tracer (a gradient), all numbers are traced and the program is
+    compiled on ``cfg.static()``.
+    """
+    traced = any(
+        isinstance(v, jax.Array | np.ndarray | jax.core.Tracer) for v in cfg.numbers().values()
+    )
+    return (cfg.static(), True) if traced else (cfg, False)
+
+
 def per_scenario(cfg: PlannerConfig, n: int) -> dict[str, jax.Array]:
-    """``cfg.numbers()``, each broadcast to (n,) float32: a number may be a
-    scalar or hold one value per scenario.
+    """The numbers to pass ``per_device``: with traced numbers (``split``) each
+    of ``cfg.numbers()`` broadcast to (n,) float32 (a scalar, or one value per
+    scenario); otherwise none.
 
     Raises:
       ValueError: a number whose shape is neither () nor (n,).
     """
+    if not split(cfg)[1]:
+        return {}
     out = {}
     for name, value in cfg.numbers().items():
         x = jnp.asarray(value, jnp.float32)
@@ -415,8 +433,8 @@ def plan(
 
     Not reverse-differentiable (the starts, restarts and early stop are
     ``while_loop``s); differentiate through ``replan(..., differentiable=True)``.
-    Configs that differ only in their numbers (``config.NUMBERS``) reuse the
-    compiled function.
+    Numbers given as arrays or tracers (``config.NUMBERS``) are traced, so
+    configs that differ only in those share one compiled function (``split``).
     """
     cfg = PlannerConfig() if cfg is None else cfg
     check_inputs(scenario, cfg, batched=False)
@@ -424,7 +442,7 @@ def plan(
     # the bit: Adam's normalised steps amplify float differences of two
     # differently compiled programs into different plans
     one = jax.tree.map(lambda x: x[None], scenario.replace(meta=()))
-    out = _single_device(cfg.static())(one, key_data(key), per_scenario(cfg, 1))
+    out = _single_device(split(cfg)[0])(one, key_data(key), per_scenario(cfg, 1))
     return jax.tree.map(lambda x: x[0], out)
 
 
@@ -448,7 +466,8 @@ def replan(
     early stop are ``while_loop``s.
     """
     check_inputs(scenario, cfg, batched=False)
-    numbers = cfg.numbers()
+    static, traced = split(cfg)
+    numbers = cfg.numbers() if traced else {}
     return _optimise_jit(
-        params, opt_state, scenario.replace(meta=()), numbers, cfg.static(), differentiable
+        params, opt_state, scenario.replace(meta=()), numbers, static, differentiable
     )

@@ -74,6 +74,7 @@ def test_reactive_traffic_differs_from_replay_a_follower_brakes(batch):
     assert closed < recorded - 1.0, (closed, recorded)  # it braked behind the ego
 
 
+@pytest.mark.slow
 def test_bad_input_is_named(tmp_path, batch):
     with pytest.raises(ValueError, match="meta lacks"):
         cosim.run(stgjax.make_scenario([0.0, 0.0, 20.0, 0.0]), "STG", CFG, SHORT)
@@ -123,3 +124,11 @@ def test_scores_by_hand():
     assert m["time_in_safety_gap"] == pytest.approx(0.9)
     assert m["discomfort"] == pytest.approx(0.0, abs=1e-6)
     assert m["fallbacks"] == 1 and m["conflicts"] == 1
+
+
+@pytest.mark.slow
+def test_sumo_driving_its_own_ego_replays_the_recording(batch):
+    # SL2015 in closed loop is the recorded run: the same seed, nobody else in control
+    one = stgjax.index(batch, 2)
+    r = cosim.run(one, "SL2015", CFG, cosim.CosimConfig(duration=5.0))
+    np.testing.assert_allclose(r.positions, np.asarray(one.sl2015), atol=1e-3)

@@ -2,12 +2,13 @@
 with respect to a constant through ``replan``."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import SMALL, traffic_scenario
 
 import stgjax
-from stgjax import config, parallel
+from stgjax import config, parallel, planner
 
 CFG = SMALL.replace(iters=5)
 
@@ -36,9 +37,16 @@ def test_a_sweep_of_eight_values_is_one_compiled_call_and_equals_a_loop():
     assert fn._cache_size() - before <= 1  # both sweeps: one compilation
     assert not np.array_equal(np.asarray(sweep.loss), np.asarray(again.loss))
     assert len(set(np.asarray(sweep.loss).tolist())) > 1  # the values did reach the planner
-    for i in (0, 5):
-        one = stgjax.plan(sc, CFG.with_numbers({"potential.b1": float(b1[i])}))
+    for i in (0, 5):  # the sweep equals a loop over its values (traced numbers both)
+        one = stgjax.plan(sc, CFG.with_numbers({"potential.b1": jnp.float32(b1[i])}))
         np.testing.assert_array_equal(one.positions, sweep.positions[i])
+
+
+def test_plain_numbers_stay_compile_time_constants():
+    static, traced = planner.split(CFG.with_numbers({"potential.b1": 50.0}))
+    assert not traced and static.potential.b1 == 50.0  # the default program, to the bit
+    static, traced = planner.split(CFG.with_numbers({"potential.b1": np.array([50.0, 60.0])}))
+    assert traced and static == CFG.static()
 
 
 def test_a_number_of_the_wrong_shape_is_named():
@@ -56,8 +64,8 @@ def test_gradient_with_respect_to_a_constant_through_replan_matches_finite_diffe
         new = cfg.with_numbers({"potential.c1": c1})
         return stgjax.replan(sc, new, params, opt_state, differentiable=True).loss
 
-    grad = float(jax.grad(u_total)(1.0))
+    grad = float(jax.grad(u_total)(jnp.float32(1.0)))
     eps = 3e-3
-    fd = float((u_total(1.0 + eps) - u_total(1.0 - eps)) / (2 * eps))
+    fd = float((u_total(jnp.float32(1.0 + eps)) - u_total(jnp.float32(1.0 - eps))) / (2 * eps))
     assert np.isfinite(grad) and grad != 0.0
     assert grad == pytest.approx(fd, rel=1e-3)
