@@ -176,20 +176,7 @@ def _segment_kernel(
 ) -> tuple[jax.Array, jax.Array]:
     """The same layer over the edge list: gathers, segment softmax per
     (destination, relation), segment sum; works on any graph of these types.
-
-    Args:
-      params: the layer's weights by name (``GATLayer``): ``ego`` (D, H + 4W),
-        ``actor`` (D, 2W + H), ``vs`` / ``vd`` (D, 2W + 2H), ``bias`` (T, W),
-        ``c_edge`` (R, H) the edge-feature weight c of each relation.
-      h: (n, D) node embeddings in ``graph.layout`` order (ego, A actors,
-        N_V V_s, N_V V_d).
-      g: the step graph (its edge features, masks and, for the segment
-        kernel, senders / receivers / types).
-      n_heads: H; width: W (H divides W); n_virtual: N_V.
-
-    Returns:
-      (n, W) new embeddings before the activation, and (A, H) the actor ->
-      ego attention coefficients (0 on empty slots).
+    Arguments and result as ``_dense_kernel``'s.
     """
     p, n_h, w, n_v = params, n_heads, width, n_virtual
     n = h.shape[0]
