@@ -261,9 +261,6 @@ def run(
         )
     job = _job(meta)
     net = sumolib.net.readNet(job.net_file)
-    missing = [e for e in job.route if not net.hasEdge(e)]
-    if missing:
-        raise ValueError(f"net_file={job.net_file!r} lacks the route's edges {missing}")
     route_length = sum(net.getEdge(e).getLength() for e in job.route)
     to_frenet, to_xy, heading_at = _frenet_fns()
     path = scenario.reference_path

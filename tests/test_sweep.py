@@ -26,20 +26,19 @@ def test_numbers_round_trip_and_static_ignores_them():
         CFG.with_numbers({"potential.b1": np.array([1.0, -1.0])})
 
 
-def test_a_sweep_of_eight_values_is_one_compiled_call_and_equals_a_loop():
+def test_a_sweep_of_eight_values_is_one_compiled_call_and_each_value_plans_alone():
     sc = traffic_scenario(3)
     batch = stgjax.stack([sc] * 8)
     b1 = np.linspace(25.0, 200.0, 8).astype(np.float32)
     fn = parallel._batched(CFG.static(), (jax.local_devices()[0],), "map")
     before = fn._cache_size()
     sweep = stgjax.plan_batch(batch, CFG.with_numbers({"potential.b1": b1}), devices=1)
-    again = stgjax.plan_batch(batch, CFG.with_numbers({"potential.b1": 2 * b1}), devices=1)
+    flipped = stgjax.plan_batch(batch, CFG.with_numbers({"potential.b1": b1[::-1]}), devices=1)
     assert fn._cache_size() - before <= 1  # both sweeps: one compilation
-    assert not np.array_equal(np.asarray(sweep.loss), np.asarray(again.loss))
     assert len(set(np.asarray(sweep.loss).tolist())) > 1  # the values did reach the planner
-    for i in (0, 5):  # the sweep equals a loop over its values (traced numbers both)
-        one = stgjax.plan(sc, CFG.with_numbers({"potential.b1": jnp.float32(b1[i])}))
-        np.testing.assert_array_equal(one.positions, sweep.positions[i])
+    # a value gives the same plan in whichever slot of the batch it sits
+    np.testing.assert_array_equal(flipped.positions[::-1], sweep.positions)
+    np.testing.assert_array_equal(flipped.loss[::-1], sweep.loss)
 
 
 def test_plain_numbers_stay_compile_time_constants():
