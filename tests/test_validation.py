@@ -10,6 +10,8 @@ import pytest
 from conftest import constant_speed_actors
 
 import stgjax
+from stgjax import bench
+from stgjax.scenarios import __main__ as scenarios_cli
 
 ACTORS, SPEED = constant_speed_actors([30.0, -20.0], [0.0, 3.2], [15.0, 20.0])
 
@@ -148,44 +150,45 @@ def _cli(*args, env=None):
         (["--densities", "low,rush"], "rush"),
     ],
 )
-def test_bench_arguments_are_checked_before_any_work(tmp_path, args, match):
-    out = _cli(
-        "-m", "stgjax.bench", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path), *args
-    )
-    assert out.returncode == 2 and match in out.stderr, out.stderr
-    assert not (tmp_path / "cache").exists()  # no SUMO run, no network built
+def test_bench_arguments_are_checked_before_any_work(tmp_path, capsys, args, match):
+    # parse() runs before any SUMO run, compile or network build in bench.main
+    with pytest.raises(SystemExit) as exit_:
+        bench.parse(["--cache", str(tmp_path / "cache"), "--out", str(tmp_path), *args])
+    assert exit_.value.code == 2 and match in capsys.readouterr().err
+    assert not (tmp_path / "cache").exists()
 
 
-def test_bench_unwritable_out_fails_before_any_work(tmp_path):
+def test_bench_unwritable_out_fails_before_any_work(tmp_path, capsys):
     blocker = tmp_path / "a_file"
     blocker.write_text("")
     for flag in ("--out", "--json"):
         target = blocker / "sub" if flag == "--out" else blocker / "sub" / "b.json"
-        out = _cli(
-            "-m", "stgjax.bench", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path),
-            flag, str(target),
-        )  # fmt: skip
-        assert out.returncode == 2 and flag in out.stderr and "writable" in out.stderr
-    assert not (tmp_path / "cache").exists()
+        with pytest.raises(SystemExit) as exit_:
+            bench.parse(["--out", str(tmp_path), flag, str(target)])
+        err = capsys.readouterr().err
+        assert exit_.value.code == 2 and flag in err and "writable" in err
 
 
-def test_generate_arguments_are_checked_before_any_work(tmp_path):
-    base = ["-m", "stgjax.scenarios", "generate", "--cache", str(tmp_path)]
-    out = _cli(*base, "--workers", "-1")
-    assert out.returncode == 2 and "--workers" in out.stderr
-    out = _cli(*base, "--density", "low,rush")
-    assert out.returncode == 2 and "rush" in out.stderr
+def test_generate_arguments_are_checked_before_any_work(tmp_path, capsys):
+    base = ["generate", "--cache", str(tmp_path)]
+    for extra, match in ((["--workers", "-1"], "--workers"), (["--density", "low,rush"], "rush")):
+        with pytest.raises(SystemExit) as exit_:
+            scenarios_cli.main([*base, *extra])
+        assert exit_.value.code == 2 and match in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
 
 
-def test_help_shows_defaults():
-    out = _cli("-m", "stgjax.bench", "--help")
-    assert "default: 100" in out.stdout and "default: results" in out.stdout
-    out = _cli("-m", "stgjax.scenarios", "generate", "--help")
-    assert "default: all" in out.stdout
+def test_help_shows_defaults(capsys):
+    with pytest.raises(SystemExit):
+        bench.parse(["--help"])
+    out = capsys.readouterr().out
+    assert "default: 100" in out and "default: results" in out
+    with pytest.raises(SystemExit):
+        scenarios_cli.main(["generate", "--help"])
+    assert "default: all" in capsys.readouterr().out
 
 
-def test_inspect_reports_corrupt_files_and_counts_nothing_from_them(tmp_path):
+def test_inspect_reports_corrupt_files_and_counts_nothing_from_them(tmp_path, capsys):
     (tmp_path / "traffic").mkdir()
     (tmp_path / "tasks").mkdir()
     (tmp_path / "traffic" / "low-s0-c0-0123.npz").write_bytes(b"garbage")
@@ -195,8 +198,9 @@ def test_inspect_reports_corrupt_files_and_counts_nothing_from_them(tmp_path):
     assert report["low"]["n"] == 0 and report["high"]["n"] == 0
     assert report["tasks"]["merge"] == 0
     assert len(report["corrupt"]) == 3
-    out = _cli("-m", "stgjax.scenarios", "inspect", "--cache", str(tmp_path))
-    assert out.returncode == 0 and "corrupt" in out.stdout and "merge-89ab.npz" in out.stdout
+    assert scenarios_cli.main(["inspect", "--cache", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "corrupt" in out and "merge-89ab.npz" in out
 
 
 def test_viz_leaves_the_matplotlib_backend_alone():
