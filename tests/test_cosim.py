@@ -11,7 +11,10 @@ from stgjax import cosim
 from stgjax.scenarios import networks
 
 SHORT = cosim.CosimConfig(duration=2.0, execute=10, replan_iters=2)
-CFG = SMALL.replace(iters=5)
+# one GAT layer: the loop, not the network, is under test here (compiles faster)
+CFG = SMALL.replace(
+    iters=5, model=stgjax.ModelConfig(n_virtual=5, width=8, heads=1, layers=1, mlp_hidden=16)
+)
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,11 @@ from conftest import SMALL, traffic_scenario
 import stgjax
 from stgjax import config, parallel, planner
 
-CFG = SMALL.replace(iters=5)
+# one GAT layer: these tests are about the numbers, not the network (compiles faster)
+TINY = SMALL.replace(
+    model=stgjax.ModelConfig(n_virtual=5, width=8, heads=1, layers=1, mlp_hidden=16)
+)
+CFG = TINY.replace(iters=5)
 
 
 def test_numbers_round_trip_and_static_ignores_them():
