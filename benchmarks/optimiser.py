@@ -10,7 +10,7 @@ discomfort and distance of the feasible plans, the optimiser steps used
 (steady state, the batch split over 2 host devices unless XLA_FLAGS says
 otherwise). ``--study iters`` varies K with early stopping off; ``comfort``
 compares the comfort choices (the comfort term's weight, hard jerk bounds);
-``starts`` one start against two.
+``starts`` one start against two; ``stop`` the early stop's patience and tolerance.
 Prints a Markdown table per study.
 """
 
@@ -148,6 +148,13 @@ def main(argv: list[str] | None = None) -> int:
             base.replace(optimiser=dataclasses.replace(base.optimiser, starts=1)),
         ),
         ("two starts (default: and the neutral plan)", base),
+    ]
+    studies["stop"] = [
+        (
+            f"patience {n}, tol {t:g}",
+            base.replace(optimiser=dataclasses.replace(base.optimiser, patience=n, tol=t)),
+        )
+        for n, t in ((10, 1e-3), (5, 1e-3), (3, 1e-3), (5, 1e-2), (3, 1e-2))
     ]
     for name in args.study.split(","):
         print(f"### {name}\n\n{HEADER}\n|{'---|' * 10}")

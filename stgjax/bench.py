@@ -219,15 +219,29 @@ def _plan_stg(all_sc, cfg, key, devices, clock: _Clock) -> tuple[Any, dict]:
         all_sc, cfg, key, None if distributed else len(devices), "map"
     )
     n_dev = len(fn_args[0].ego.sharding.device_set) if distributed else min(len(devices), n)
-    t0 = time.perf_counter()
-    compiled = fn.lower(*fn_args).compile()
-    compile_s = time.perf_counter() - t0
-    clock.say(f"STG: planning {n} scenarios")
+    hits = []
+
+    def count_hits(event: str, **_: Any) -> None:
+        if event == "/jax/compilation_cache/cache_hits":
+            hits.append(event)
+
+    jax.monitoring.register_event_listener(count_hits)
+    try:
+        t0 = time.perf_counter()
+        compiled = fn.lower(*fn_args).compile()
+        compile_s = time.perf_counter() - t0
+    finally:
+        jax.monitoring.unregister_event_listener(count_hits)
+    clock.say(
+        f"STG: planning {n} scenarios (compiled in {compile_s:.1f} s"
+        + (", from the compilation cache)" if hits else ")")
+    )
     t0 = time.perf_counter()
     plans = jax.block_until_ready(finish(compiled(*fn_args)))
     wall = time.perf_counter() - t0
     timing = {
         "compile_s": compile_s,
+        "compile_cached": bool(hits),
         "stg_wall_s": wall,
         "plans_per_s": n / wall,
         "ms_per_optimiser_step": 1e3 * wall * n_dev / float(np.sum(plans.steps)),
@@ -442,7 +456,9 @@ def markdown(report: dict) -> str:
         "",
         "## Timing",
         "",
-        f"- STG compile: {t['compile_s']:.1f} s; {n_plans} "
+        f"- STG compile: {t['compile_s']:.1f} s"
+        + (" (from the persistent compilation cache)" if t.get("compile_cached") else "")
+        + f"; {n_plans} "
         f"plans in {t['stg_wall_s']:.1f} s steady state ({t['plans_per_s']:.2f} plans/s, "
         f"{t['ms_per_optimiser_step']:.1f} ms per optimiser step per device)",
         f"- STG batch-1 latency: {t['batch1_latency_ms']:.0f} ms; warm replan "
@@ -495,6 +511,12 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         "--cache", default=None, help="scenario cache (None: $STGJAX_CACHE or ~/.cache/stgjax)"
     )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    parser.add_argument(
+        "--no-compile-cache",
+        action="store_true",
+        help="compile from scratch (default: JAX's persistent compilation cache in <cache>/xla, "
+        "or $JAX_COMPILATION_CACHE_DIR)",
+    )
     dist = parser.add_argument_group(
         "jax.distributed", "one process per host; every process runs the same command"
     )
@@ -541,9 +563,22 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def _compile_cache(args: argparse.Namespace) -> None:
+    """JAX's persistent compilation cache in ``<cache>/xla`` (a repeat run loads
+    the compiled planner instead of compiling it), unless ``--no-compile-cache``
+    or the user has configured a cache folder already."""
+    if args.no_compile_cache:
+        jax.config.update("jax_enable_compilation_cache", False)
+    elif not jax.config.jax_compilation_cache_dir:
+        from stgjax.scenarios import cache_dir
+
+        jax.config.update("jax_compilation_cache_dir", str(cache_dir(args.cache) / "xla"))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     os.environ.setdefault("MPLBACKEND", "Agg")  # figures go to files; no display needed
+    _compile_cache(args)
     _set_devices(args.devices)
     _init_distributed(args)
     t0 = time.perf_counter()

@@ -23,6 +23,8 @@ zeroed, so empty actor slots contribute nothing.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -32,6 +34,38 @@ from stgjax import graph as G
 from stgjax.config import ModelConfig
 
 LEAKY_SLOPE = 0.2
+
+
+def matmul(module: nn.Module, name: str, x: jax.Array, w: jax.Array) -> jax.Array:
+    """``x @ w`` for the parameter ``w`` named ``name`` of ``module``.
+
+    With a ``perturbations`` collection (``planner.rollout(..., probes=...)``:
+    the deferred weight gradient), ``w`` is held constant here, ``x`` is sown
+    into ``intermediates`` and a zero perturbation is added to the product,
+    all three under the parameter's own path. The perturbation's gradient is
+    dL/d(x @ w), so dL/dw = sum over the rollout's steps of x^T dL/d(x @ w) is
+    one matmul after the scan instead of an outer product and an accumulation
+    per step. Without the collection it is the plain product. (``init``, where
+    every collection is mutable, also creates the zero perturbations: their
+    shapes are the probes'.)
+    """
+    perturbed = module.is_mutable_collection("perturbations")
+    if not (perturbed or module.has_variable("perturbations", name)):
+        return x @ w
+    module.sow("intermediates", name, x, init_fn=lambda: None, reduce_fn=lambda _, new: new)
+    return module.perturb(name, x @ jax.lax.stop_gradient(w))
+
+
+class Dense(nn.Module):
+    """``nn.Dense`` (the same parameters and initialisation) through ``matmul``."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        return matmul(self, "kernel", x, kernel) + bias
 
 
 def _masked_softmax(logits: jax.Array, mask: jax.Array, axis: int) -> jax.Array:
@@ -85,8 +119,10 @@ class GATLayer(nn.Module):
             bias=self.param("bias", nn.initializers.zeros, (G.N_NODE_TYPES, w)),
             c_edge=self.param("c_edge", nn.initializers.normal(1.0), (G.N_RELATIONS, n_h)),
         )
-        fn = _dense_kernel if self.kernel == "dense" else _segment_kernel
-        return fn(p, h, g, n_h, w, self.n_virtual)
+        if self.kernel == "dense":
+            project = lambda name, x: matmul(self, name, x, p[name])  # noqa: E731
+            return _dense_kernel(p, project, h, g, n_h, w, self.n_virtual)
+        return _segment_kernel(p, h, g, n_h, w, self.n_virtual)
 
 
 def _split(x: jax.Array, sizes: list[int]) -> list[jax.Array]:
@@ -99,7 +135,13 @@ def _split(x: jax.Array, sizes: list[int]) -> list[jax.Array]:
 
 
 def _dense_kernel(
-    params: dict, h: jax.Array, g: jraph.GraphsTuple, n_heads: int, width: int, n_virtual: int
+    params: dict,
+    project: Callable[[str, jax.Array], jax.Array],
+    h: jax.Array,
+    g: jraph.GraphsTuple,
+    n_heads: int,
+    width: int,
+    n_virtual: int,
 ) -> tuple[jax.Array, jax.Array]:
     """The layer on the fixed block layout: per relation block a masked dense
     softmax, no gathers or scatters (the default; fastest on CPU).
@@ -108,6 +150,7 @@ def _dense_kernel(
       params: the layer's weights by name (``GATLayer``): ``ego`` (D, H + 4W),
         ``actor`` (D, 2W + H), ``vs`` / ``vd`` (D, 2W + 2H), ``bias`` (T, W),
         ``c_edge`` (R, H) the edge-feature weight c of each relation.
+      project: (name, x) -> x @ params[name] (``matmul``).
       h: (n, D) node embeddings in ``graph.layout`` order (ego, A actors,
         N_V V_s, N_V V_d).
       g: the step graph (its edge features, masks and, for the segment
@@ -126,19 +169,19 @@ def _dense_kernel(
     heads = lambda x: x.reshape(x.shape[:-1] + (n_h, f))  # noqa: E731
     att = lambda logit: nn.leaky_relu(logit, LEAKY_SLOPE)  # noqa: E731
 
-    ego_dst, to_act, to_vs, to_vd, ego_root = _split(h[0] @ p["ego"], [n_h, w, w, w, w])
-    w_act, act_src, act_root = _split(h[1 : a + 1] @ p["actor"], [w, n_h, w])
+    ego_dst, to_act, to_vs, to_vd, ego_root = _split(project("ego", h[0]), [n_h, w, w, w, w])
+    w_act, act_src, act_root = _split(project("actor", h[1 : a + 1]), [w, n_h, w])
 
     # actor -> ego: masked softmax over the valid actors
     logit = att(act_src + ego_dst + c[G.REL_ACTOR_EGO] * x_e[:a, None])
     alpha = _masked_softmax(logit, m_e[:a, None], axis=0)  # (A, H)
     msg_ego = jnp.einsum("ah,ahf->hf", alpha, heads(w_act)).reshape(-1)
 
-    def chain(h_v, params, rel, start):
+    def chain(h_v, name, rel, start):
         # each virtual node attends over its left and right neighbour
         m = n_v - 1
         fwd, bwd = x_e[start : start + m], x_e[start + m : start + 2 * m]
-        w_v, src, dst, root = _split(h_v @ params, [w, n_h, n_h, w])
+        w_v, src, dst, root = _split(project(name, h_v), [w, n_h, n_h, w])
         zero_w, zero_h, zero_e = jnp.zeros((1, w)), jnp.zeros((1, n_h)), jnp.zeros(1)
         w_left = jnp.concatenate([zero_w, w_v[:-1]])  # source j-1 of receiver j
         w_right = jnp.concatenate([w_v[1:], zero_w])  # source j+1 of receiver j
@@ -162,10 +205,8 @@ def _dense_kernel(
         [
             (ego_root + msg_ego + b[G.TYPE_EGO])[None],
             act_root + to_act + b[G.TYPE_ACTOR],
-            chain(h[a + 1 : a + 1 + n_v], p["vs"], G.REL_VS_VS, off) + to_vs + b[G.TYPE_VS],
-            chain(h[a + 1 + n_v :], p["vd"], G.REL_VD_VD, off + 2 * (n_v - 1))
-            + to_vd
-            + b[G.TYPE_VD],
+            chain(h[a + 1 : a + 1 + n_v], "vs", G.REL_VS_VS, off) + to_vs + b[G.TYPE_VS],
+            chain(h[a + 1 + n_v :], "vd", G.REL_VD_VD, off + 2 * (n_v - 1)) + to_vd + b[G.TYPE_VD],
         ]
     )
     return out, alpha
@@ -237,7 +278,7 @@ class STGNet(nn.Module):
         w_in = self.param("w_in", nn.initializers.lecun_normal(), (G.NODE_FEATURES, 4 * width))
         b_in = self.param("b_in", nn.initializers.zeros, (4 * width,))
         # (unused feature columns are zero-padded by graph.build_graph)
-        lifted = (x @ w_in + b_in).reshape(-1, 4, width)
+        lifted = (matmul(self, "w_in", x, w_in) + b_in).reshape(-1, 4, width)
         h = nn.elu(
             jnp.concatenate(
                 [
@@ -256,8 +297,8 @@ class STGNet(nn.Module):
         phi = jnp.concatenate(
             [h[0], pooled, h[a + 1 : a + 1 + n_v].reshape(-1), h[a + 1 + n_v :].reshape(-1)]
         )  # eq. (13)
-        z = nn.elu(nn.Dense(c.mlp_hidden, name="mlp0")(phi))
-        z = nn.Dense(2 * n_v, name="mlp1")(z)  # eq. (14)
+        z = nn.elu(Dense(c.mlp_hidden, name="mlp0")(phi))
+        z = Dense(2 * n_v, name="mlp1")(z)  # eq. (14)
         if c.logit_norm is not None:  # bounded sharpness: no saturated softmax
             z = z.reshape(2, n_v)
             z = z - z.mean(-1, keepdims=True)

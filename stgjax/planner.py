@@ -20,6 +20,7 @@ import functools
 from typing import Any, Literal
 
 import flax.struct
+import flax.traverse_util
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -116,15 +117,30 @@ def rollout(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Rollout:
       The ``Rollout``: positions k = 0..N, U_o and U_v of k = 1..N, attention,
       and loss = sum(U_o + U_v) (eq. 21).
     """
+    return _rollout(params, scenario, cfg, None)[0]
+
+
+def _rollout(
+    params: Any, scenario: Scenario, cfg: PlannerConfig, probes: Any | None
+) -> tuple[Rollout, Any]:
+    """``rollout``; with ``probes`` (``_probes``: one zero perturbation per
+    weight matrix and step) also the inputs of every weight matrix, (N, ...)
+    per matrix, for ``value_and_grad``'s deferred weight gradient (None
+    without)."""
     net = STGNet(cfg.model)
     reach_s = potentials.reach(scenario)
 
     def step(state, xs):
-        act, spd, val, act_next, val_next = xs
+        act, spd, val, act_next, val_next, probe = xs
         c = behavior.constraints_at(state[:2], act, spd, val, scenario)
         v_s, v_d = graph.virtual_nodes(state, c, scenario, cfg)
         g = graph.build_graph(state[:4], act_next, val_next, v_s, v_d, cfg.dt)
-        y, attention = net.apply(params, g, v_s, v_d)
+        if probe is None:
+            (y, attention), sown = net.apply(params, g, v_s, v_d), None
+        else:
+            variables = {**params, "perturbations": probe}
+            (y, attention), state_ = net.apply(variables, g, v_s, v_d, mutable="intermediates")
+            sown = state_["intermediates"]
         vel = (y - state[:2]) / cfg.dt
         acc = (vel - state[2:4]) / cfg.dt
         _, s_dot_max = behavior.speed_window(c, scenario.task)
@@ -132,7 +148,7 @@ def rollout(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Rollout:
             y, vel[0], s_dot_max, act_next, val_next, reach_s, cfg.potential
         )
         jerk = (acc - state[4:]) / cfg.dt
-        return jnp.concatenate([y, vel, acc]), (y, u_o, u_v, jerk, attention)
+        return jnp.concatenate([y, vel, acc]), (y, u_o, u_v, jerk, attention, sown)
 
     xs = (
         scenario.actors[:-1],
@@ -140,15 +156,52 @@ def rollout(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Rollout:
         scenario.actor_valid[:-1],
         scenario.actors[1:],
         scenario.actor_valid[1:],
+        probes,
     )
     state0 = jnp.concatenate([scenario.ego, scenario.ego_accel])
-    _, (ys, u_o, u_v, jerk, attention) = jax.lax.scan(step, state0, xs)
+    _, (ys, u_o, u_v, jerk, attention, sown) = jax.lax.scan(step, state0, xs)
     positions = jnp.concatenate([scenario.ego[None, :2], ys])
     u_total = jnp.sum(u_o + u_v)
     # FSPS follows a path: its lateral offset from the path costs path_weight d^2
     off_path = jnp.where(scenario.task == FSPS, jnp.sum(ys[:, 1] ** 2), 0.0)
     loss = u_total + cfg.comfort * jnp.sum(jerk**2) + cfg.path_weight * off_path
-    return Rollout(positions, u_o, u_v, jerk, attention, u_total, loss)
+    return Rollout(positions, u_o, u_v, jerk, attention, u_total, loss), sown
+
+
+def _probes(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Any:
+    """Zero perturbations of every weight matrix's product, (N, ...) each
+    (``model.matmul``): ``init`` creates them with the product's shape."""
+    shapes = jax.eval_shape(
+        lambda: STGNet(cfg.model).init(jax.random.key(0), *_first_graph(scenario, cfg))
+    ).get("perturbations", {})
+    n = cfg.horizon
+    return jax.tree.map(lambda x: jnp.zeros((n, *x.shape), x.dtype), shapes)
+
+
+def value_and_grad(
+    objective: Any, params: Any, scenario: Scenario, cfg: PlannerConfig
+) -> tuple[tuple[jax.Array, Any], Any]:
+    """``jax.value_and_grad(objective, has_aux=True)(params)`` for an
+    ``objective(params, probes) -> (loss, aux)`` that rolls out with
+    ``_rollout(params, ..., probes)`` and returns its sown inputs as
+    ``aux[1]``.
+
+    Each weight matrix's gradient is deferred (``model.matmul``): the scan's
+    backward yields dL/d(x_k @ W) per step, and dL/dW = sum_k x_k^T dL/d(x_k
+    @ W) is one (D_in, N rows) x (N rows, D_out) matmul after it, instead of
+    an outer product and an accumulation into a carried gradient at every
+    step. Equal to plain autodiff up to float rounding (tested).
+    """
+    probes = _probes(params, scenario, cfg)
+    (loss, aux), (grads, g_probes) = jax.value_and_grad(objective, argnums=(0, 1), has_aux=True)(
+        params, probes
+    )
+    flat = flax.traverse_util.flatten_dict(grads["params"])
+    sown = flax.traverse_util.flatten_dict(aux[1])
+    for path, g in flax.traverse_util.flatten_dict(g_probes).items():
+        x = sown[path]
+        flat[path] = flat[path] + x.reshape(-1, x.shape[-1]).T @ g.reshape(-1, g.shape[-1])
+    return (loss, aux), {**grads, "params": flax.traverse_util.unflatten_dict(flat)}
 
 
 def optimiser(cfg: PlannerConfig, eps_root: float = 0.0) -> optax.GradientTransformation:
@@ -170,9 +223,8 @@ def _neutral(params: Any, on: jax.Array | bool) -> Any:
     return {**params, "params": {**params["params"], "mlp1": head}}
 
 
-def _init(
-    scenario: Scenario, cfg: PlannerConfig, key: jax.Array, neutral: jax.Array | bool = False
-) -> tuple[Any, Any]:
+def _first_graph(scenario: Scenario, cfg: PlannerConfig) -> tuple[Any, jax.Array, jax.Array]:
+    """(G_0, V_s, V_d) of the scenario's first step: the network's input shapes."""
     shifted, _ = _shift(scenario)
     state = shifted.ego
     c = behavior.constraints_at(
@@ -180,7 +232,14 @@ def _init(
     )
     v_s, v_d = graph.virtual_nodes(state, c, shifted, cfg)
     g = graph.build_graph(state, shifted.actors[1], shifted.actor_valid[1], v_s, v_d, cfg.dt)
-    params = _neutral(STGNet(cfg.model).init(key, g, v_s, v_d), neutral)
+    return g, v_s, v_d
+
+
+def _init(
+    scenario: Scenario, cfg: PlannerConfig, key: jax.Array, neutral: jax.Array | bool = False
+) -> tuple[Any, Any]:
+    variables = STGNet(cfg.model).init(key, *_first_graph(scenario, cfg))
+    params = _neutral({"params": variables["params"]}, neutral)
     return params, optimiser(cfg).init(params)
 
 
@@ -229,10 +288,17 @@ def _optimise(
     tx = optimiser(cfg, eps_root=1e-12 if differentiable else 0.0)
     o = cfg.optimiser
 
-    def evaluate(p, it):
-        out = rollout(p, shifted, cfg)
+    def evaluate(p, it, probes=None):
+        out, sown = _rollout(p, shifted, cfg, probes)
         feasible = metrics.is_feasible(out.positions, shifted, cfg)
-        return out.loss, _Best(p, out.positions, out.attention, out.loss, out.u_total, feasible, it)
+        best = _Best(p, out.positions, out.attention, out.loss, out.u_total, feasible, it)
+        return out.loss, (best, sown)
+
+    def grad(p, it):
+        if differentiable:  # plain autodiff: the deferred gradient's stop_gradient would
+            # hide the weights' uses from a derivative through the optimisation
+            return jax.value_and_grad(evaluate, has_aux=True)(p, it)
+        return value_and_grad(lambda p, probes: evaluate(p, it, probes), p, shifted, cfg)
 
     def keep(new: _Best, old: _Best) -> _Best:
         return _pick(better(new.feasible, new.loss, old.feasible, old.loss), new, old)
@@ -243,7 +309,7 @@ def _optimise(
 
     def step(carry):
         it, p, s, best, history, anchor, since = carry
-        (loss, new), grads = jax.value_and_grad(evaluate, has_aux=True)(p, it)
+        (loss, (new, _)), grads = grad(p, it)
         best = keep(new, best)
         # converged: the best (feasible) loss moved less than tol in `patience` steps
         moved = best.feasible != anchor[1]
@@ -254,7 +320,7 @@ def _optimise(
         history = history.at[it].set(loss)
         return it + 1, optax.apply_updates(p, updates), s, best, history, anchor, since
 
-    _, worst = jax.eval_shape(evaluate, params, jnp.int32(0))
+    _, (worst, _) = jax.eval_shape(evaluate, params, jnp.int32(0))
     worst = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), worst)
     worst = worst.replace(params=params, loss=jnp.float32(jnp.inf), it=jnp.int32(-1))
     history = jnp.full((o.iters,), jnp.nan, jnp.float32)
@@ -265,7 +331,7 @@ def _optimise(
     else:
         carry = jax.lax.while_loop(running, step, carry)
     it, p, s, best, history, _, _ = carry
-    best = keep(evaluate(p, it)[1], best)
+    best = keep(evaluate(p, it)[1][0], best)
     positions = best.positions.at[:, 0].add(s0)
     vel, acc, jerk = metrics.kinematics(positions, scenario, cfg.dt)
     return Plan(

@@ -63,6 +63,26 @@ def test_quick_json_matches_the_schema(quick):
 
 
 @pytest.mark.slow
+def test_a_repeat_run_loads_the_compiled_planner_and_plans_the_same(quick):
+    report, _, tmp = quick
+    out = subprocess.run(
+        [sys.executable, "-m", "stgjax.bench", "--quick", "--no-figures", "--json",
+         str(tmp / "again.json"), "--out", str(tmp / "again"), "--cache", str(tmp / "cache")],
+        capture_output=True, text=True, timeout=1500,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    again = json.loads((tmp / "again.json").read_text())
+    assert not report["timing"]["compile_cached"]  # the first run compiled, into <cache>/xla
+    assert any((tmp / "cache" / "xla").iterdir())
+    assert again["timing"]["compile_cached"], out.stdout
+    assert "from the compilation cache" in out.stdout
+    # the cached executable is the same program: the same plans, to the bit
+    for density, per in report["per_scenario"].items():
+        for name in ("discomfort", "risk", "distance", "u_total"):
+            assert per["STG"][name] == again["per_scenario"][density]["STG"][name]
+
+
+@pytest.mark.slow
 def test_summary_is_recomputed_from_per_scenario_metrics(quick):
     report = quick[0]
     for density, per in report["per_scenario"].items():

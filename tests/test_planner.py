@@ -1,6 +1,8 @@
 """The jitted planner: transformations agree, padding is invisible, plans are feasible
 and drive sensibly."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -27,6 +29,36 @@ def test_rollout_jit_equals_eager():
     np.testing.assert_allclose(eager.positions[:10], jitted.positions[:10], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(eager.positions, jitted.positions, rtol=1e-3, atol=1e-3)
     np.testing.assert_allclose(eager.loss, jitted.loss, rtol=1e-3)
+
+
+@pytest.mark.parametrize("attention", ["dense", "segment"])
+def test_deferred_weight_gradient_equals_autodiff(attention):
+    # planner.value_and_grad computes each weight matrix's gradient after the
+    # scan from the sown inputs and the perturbations' gradients; it must equal
+    # jax.value_and_grad of the same loss (the segment kernel defers only the
+    # input projection and the MLP)
+    cfg = SMALL.replace(model=dataclasses.replace(SMALL.model, attention=attention))
+    sc, _ = planner._shift(traffic_scenario(1))
+    params, _ = stgjax.init(sc, cfg, jax.random.key(3))
+
+    def objective(p, probes):
+        out, sown = planner._rollout(p, sc, cfg, probes)
+        return out.loss, (out.u_total, sown)
+
+    (loss, (u_total, _)), deferred = jax.jit(
+        lambda p: planner.value_and_grad(objective, p, sc, cfg)
+    )(params)
+    plain_loss, plain = jax.jit(jax.value_and_grad(lambda p: planner.rollout(p, sc, cfg).loss))(
+        params
+    )
+    np.testing.assert_allclose(loss, plain_loss, rtol=1e-6)
+    assert jax.tree.structure(deferred) == jax.tree.structure(plain)
+    for a, b in zip(jax.tree.leaves(deferred), jax.tree.leaves(plain), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
+    # and the deferred path really took the weight matrices out of the scan
+    probes = planner._probes(params, sc, cfg)
+    assert {"w_in", "mlp0", "mlp1"} <= set(probes)
+    assert ("gat0" in probes) == (attention == "dense")
 
 
 def test_second_scenario_does_not_recompile():
