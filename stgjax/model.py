@@ -19,6 +19,10 @@ softmax per relation block; no gathers or scatters) and ``"segment"`` runs
 jraph-style segment softmax / segment sum over the GraphsTuple's edge list.
 Masked logits use ``finfo.min`` (never -inf) and masked coefficients are
 zeroed, so empty actor slots contribute nothing.
+
+Every weight matrix is applied through ``matmul``, which lets the planner
+take the weights' gradients after the rollout's scan, one matmul each
+(``planner.value_and_grad``), instead of at every step inside it.
 """
 
 from __future__ import annotations
