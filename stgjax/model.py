@@ -49,11 +49,11 @@ def matmul(module: nn.Module, name: str, x: jax.Array, w: jax.Array) -> jax.Arra
     all three under the parameter's own path. The perturbation's gradient is
     dL/d(x @ w), so dL/dw = sum over the rollout's steps of x^T dL/d(x @ w) is
     one matmul after the scan instead of an outer product and an accumulation
-    per step. Without the collection it is the plain product. (``init``, where
-    every collection is mutable, also creates the zero perturbations: their
-    shapes are the probes'.)
+    per step. Without the collection it is the plain product. (``init`` with
+    every collection mutable, ``mutable=True``, creates the zero perturbations:
+    their shapes are the probes'; a plain ``init`` creates only ``params``.)
     """
-    perturbed = module.is_mutable_collection("perturbations")
+    perturbed = all(module.is_mutable_collection(c) for c in ("perturbations", "intermediates"))
     if not (perturbed or module.has_variable("perturbations", name)):
         return x @ w
     module.sow("intermediates", name, x, init_fn=lambda: None, reduce_fn=lambda _, new: new)
@@ -70,6 +70,21 @@ class Dense(nn.Module):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         return matmul(self, "kernel", x, kernel) + bias
+
+
+@jax.custom_jvp
+def elu(x: jax.Array) -> jax.Array:
+    """ELU (``nn.elu``), differentiated from its output: elu'(x) = 1 for
+    y > 0, else y + 1, so the backward keeps y alone instead of a mask and
+    exp(x) (fewer residuals in the rollout's scan)."""
+    return nn.elu(x)
+
+
+@elu.defjvp
+def _elu_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    y = nn.elu(x)
+    return y, t * jnp.where(y > 0, 1.0, y + 1.0)
 
 
 def _masked_softmax(logits: jax.Array, mask: jax.Array, axis: int) -> jax.Array:
@@ -193,14 +208,14 @@ def _dense_kernel(
         src_right = jnp.concatenate([src[1:], zero_h])
         e_left = jnp.concatenate([zero_e, fwd])[:, None]
         e_right = jnp.concatenate([bwd, zero_e])[:, None]
-        logits = jnp.stack(
-            [att(src_left + dst + c[rel] * e_left), att(src_right + dst + c[rel] * e_right)],
-            axis=1,
-        )  # (N_V, 2, H)
-        idx = jnp.arange(n_v)
-        mask = jnp.stack([idx > 0, idx < n_v - 1], axis=1)[..., None]
-        coef = _masked_softmax(logits, mask, axis=1)
-        msg = coef[:, 0, :, None] * heads(w_left) + coef[:, 1, :, None] * heads(w_right)
+        # a softmax over two neighbours is a sigmoid of the logits' difference;
+        # the end nodes have one neighbour, which takes all of the weight
+        left = att(src_left + dst + c[rel] * e_left)  # (N_V, H)
+        right = att(src_right + dst + c[rel] * e_right)
+        idx = jnp.arange(n_v)[:, None]
+        coef = jax.nn.sigmoid(left - right)  # the left neighbour's weight
+        coef = jnp.where(idx == 0, 0.0, jnp.where(idx == n_v - 1, 1.0, coef))
+        msg = coef[..., None] * heads(w_left) + (1.0 - coef)[..., None] * heads(w_right)
         return root + msg.reshape(n_v, w)
 
     off = 2 * a + 2 * n_v  # edge blocks: [A, A, N_V, N_V, 2(N_V-1), 2(N_V-1)]
@@ -283,7 +298,7 @@ class STGNet(nn.Module):
         b_in = self.param("b_in", nn.initializers.zeros, (4 * width,))
         # (unused feature columns are zero-padded by graph.build_graph)
         lifted = (matmul(self, "w_in", x, w_in) + b_in).reshape(-1, 4, width)
-        h = nn.elu(
+        h = elu(
             jnp.concatenate(
                 [
                     lifted[:1, G.TYPE_EGO],
@@ -295,13 +310,13 @@ class STGNet(nn.Module):
         )
         for i in range(c.layers):
             h, alpha = GATLayer(width, c.heads, c.attention, n_v, name=f"gat{i}")(h, g)
-            h = nn.elu(h)  # eq. (11)
+            h = elu(h)  # eq. (11)
         actor_mask = g.nodes["mask"][1 : a + 1]
         pooled = jnp.sum(jnp.where(actor_mask[:, None], h[1 : a + 1], 0.0), axis=0)  # eq. (12)
         phi = jnp.concatenate(
             [h[0], pooled, h[a + 1 : a + 1 + n_v].reshape(-1), h[a + 1 + n_v :].reshape(-1)]
         )  # eq. (13)
-        z = nn.elu(Dense(c.mlp_hidden, name="mlp0")(phi))
+        z = elu(Dense(c.mlp_hidden, name="mlp0")(phi))
         z = Dense(2 * n_v, name="mlp1")(z)  # eq. (14)
         if c.logit_norm is not None:  # bounded sharpness: no saturated softmax
             z = z.reshape(2, n_v)

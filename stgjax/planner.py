@@ -170,9 +170,12 @@ def _rollout(
 
 def _probes(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Any:
     """Zero perturbations of every weight matrix's product, (N, ...) each
-    (``model.matmul``): ``init`` creates them with the product's shape."""
+    (``model.matmul``): ``init(..., mutable=True)`` creates them with the
+    product's shape."""
     shapes = jax.eval_shape(
-        lambda: STGNet(cfg.model).init(jax.random.key(0), *_first_graph(scenario, cfg))
+        lambda: STGNet(cfg.model).init(
+            jax.random.key(0), *_first_graph(scenario, cfg), mutable=True
+        )
     ).get("perturbations", {})
     n = cfg.horizon
     return jax.tree.map(lambda x: jnp.zeros((n, *x.shape), x.dtype), shapes)

@@ -4,6 +4,7 @@ kinematic mode's feasibility by construction."""
 import dataclasses
 
 import chex
+import flax.linen
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import stgjax
-from stgjax import behavior, graph, metrics, planner
+from stgjax import behavior, graph, metrics, model, planner
 from stgjax.model import STGNet
 
 LIM = stgjax.Limits.create(v_max=22.0, v_min=5.0, a_max_long=3.0, a_max_lat=1.5, s_safe=10.0)
@@ -128,6 +129,26 @@ def test_dense_and_segment_kernels_agree():
     np.testing.assert_allclose(a1, a2, atol=1e-6)
     assert abs(float(a1.sum()) - 1.0) < 1e-5  # softmax over the valid actors
     assert np.all(np.asarray(a1)[~np.asarray(sc.actor_valid[1])] == 0)
+
+
+def test_elu_differentiated_from_its_output_equals_elu():
+    # model.elu's derivative is taken from y = elu(x) (1 for y > 0, else y + 1);
+    # it must equal d/dx of flax's elu, exp(x) below 0, including x = 0 and tails
+    x = jnp.concatenate([jnp.linspace(-20.0, 5.0, 1001), jnp.array([0.0, -1e-7, 1e-7])])
+    np.testing.assert_array_equal(model.elu(x), flax.linen.elu(x))
+    mine = jax.vmap(jax.grad(model.elu))(x)
+    want = jax.vmap(jax.grad(flax.linen.elu))(x)
+    np.testing.assert_allclose(mine, want, rtol=1e-6, atol=1e-7)
+    jitted = jax.jit(jax.vmap(jax.grad(model.elu)))(x)  # as the planner runs it
+    np.testing.assert_allclose(jitted, want, rtol=1e-6, atol=1e-7)
+
+
+def test_plain_init_creates_only_the_weights():
+    sc = traffic_scenario(3)
+    c = behavior.constraints_at(sc.ego[:2], sc.actors[0], sc.actor_speed[0], sc.actor_valid[0], sc)
+    v_s, v_d = graph.virtual_nodes(sc.ego, c, sc, SMALL)
+    g = graph.build_graph(sc.ego, sc.actors[1], sc.actor_valid[1], v_s, v_d, 0.1)
+    assert set(STGNet(SMALL.model).init(jax.random.key(1), g, v_s, v_d)) == {"params"}
 
 
 _rollout = jax.jit(planner.rollout, static_argnums=2)
