@@ -303,18 +303,12 @@ def main(argv: list[str] | None = None) -> int:
     ratios = {"step_eager": [], "step_compiled": [], "plan": []}
     eager_s = []
     compile_s = None
+    vg = jax.jit(planner.loss_and_grad, static_argnums=2)  # one compile for every scenario
     for i in range(args.n):
         sc = stgjax.index(batch, i).replace(meta=())
         params, _ = stgjax.init(sc, cfg, jax.random.key(0))
-        shifted, _ = planner._shift(sc)
-
-        def jax_objective(p, probes, shifted=shifted):
-            out, sown = planner._rollout(p, shifted, cfg, probes)
-            return out.loss, (None, sown)
-
-        vg = jax.jit(lambda p, s=shifted, f=jax_objective: planner.value_and_grad(f, p, s, cfg))
-        (loss_j, _), grads_j = jax.block_until_ready(vg(params))
-        t_jax = median_s(lambda p=params, f=vg: jax.block_until_ready(f(p)), 20)
+        loss_j, grads_j = jax.block_until_ready(vg(params, sc, cfg))
+        t_jax = median_s(lambda p=params, sc=sc: jax.block_until_ready(vg(p, sc, cfg)), 20)
 
         objective = make_objective(torch_problem(sc, cfg), cfg)
         w = torch_params(params)

@@ -139,8 +139,8 @@ def _rollout(
             (y, attention), sown = net.apply(params, g, v_s, v_d), None
         else:
             variables = {**params, "perturbations": probe}
-            (y, attention), state_ = net.apply(variables, g, v_s, v_d, mutable="intermediates")
-            sown = state_["intermediates"]
+            (y, attention), written = net.apply(variables, g, v_s, v_d, mutable="intermediates")
+            sown = written["intermediates"]
         vel = (y - state[:2]) / cfg.dt
         acc = (vel - state[2:4]) / cfg.dt
         _, s_dot_max = behavior.speed_window(c, scenario.task)
@@ -168,7 +168,7 @@ def _rollout(
     return Rollout(positions, u_o, u_v, jerk, attention, u_total, loss), sown
 
 
-def _probes(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Any:
+def _probes(scenario: Scenario, cfg: PlannerConfig) -> Any:
     """Zero perturbations of every weight matrix's product, (N, ...) each
     (``model.matmul``): ``init(..., mutable=True)`` creates them with the
     product's shape."""
@@ -195,7 +195,7 @@ def value_and_grad(
     an outer product and an accumulation into a carried gradient at every
     step. Equal to plain autodiff up to float rounding (tested).
     """
-    probes = _probes(params, scenario, cfg)
+    probes = _probes(scenario, cfg)
     (loss, aux), (grads, g_probes) = jax.value_and_grad(objective, argnums=(0, 1), has_aux=True)(
         params, probes
     )
@@ -205,6 +205,21 @@ def value_and_grad(
         x = sown[path]
         flat[path] = flat[path] + x.reshape(-1, x.shape[-1]).T @ g.reshape(-1, g.shape[-1])
     return (loss, aux), {**grads, "params": flax.traverse_util.unflatten_dict(flat)}
+
+
+def loss_and_grad(params: Any, scenario: Scenario, cfg: PlannerConfig) -> tuple[jax.Array, Any]:
+    """(loss, dloss/dparams) of one optimiser step: the rollout's objective
+    (``Rollout.loss``) from ``scenario`` with s measured from the ego, as
+    ``plan`` optimises it, through ``value_and_grad``. Traceable; jit it.
+    """
+    shifted, _ = _shift(scenario)
+
+    def objective(p, probes):
+        out, sown = _rollout(p, shifted, cfg, probes)
+        return out.loss, (None, sown)
+
+    (loss, _), grads = value_and_grad(objective, params, shifted, cfg)
+    return loss, grads
 
 
 def optimiser(cfg: PlannerConfig, eps_root: float = 0.0) -> optax.GradientTransformation:

@@ -55,8 +55,13 @@ def test_deferred_weight_gradient_equals_autodiff(attention):
     assert jax.tree.structure(deferred) == jax.tree.structure(plain)
     for a, b in zip(jax.tree.leaves(deferred), jax.tree.leaves(plain), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
+    # the public step, planner.loss_and_grad, is the same computation
+    step_loss, step_grads = jax.jit(planner.loss_and_grad, static_argnums=2)(params, sc, cfg)
+    np.testing.assert_allclose(step_loss, plain_loss, rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(step_grads), jax.tree.leaves(plain), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
     # and the deferred path really took the weight matrices out of the scan
-    probes = planner._probes(params, sc, cfg)
+    probes = planner._probes(sc, cfg)
     assert {"w_in", "mlp0", "mlp1"} <= set(probes)
     assert ("gat0" in probes) == (attention == "dense")
 
