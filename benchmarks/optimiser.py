@@ -10,7 +10,9 @@ discomfort and distance of the feasible plans, the optimiser steps used
 (steady state, the batch split over 2 host devices unless XLA_FLAGS says
 otherwise). ``--study iters`` varies K with early stopping off; ``comfort``
 compares the comfort choices (the comfort term's weight, hard jerk bounds);
-``starts`` one start against two; ``stop`` the early stop's patience and tolerance.
+``starts`` one start against two; ``stop`` the early stop's patience and tolerance;
+``lr`` Adam's learning rate (steps used against plan quality); ``model`` the
+network's size (``MODELS``).
 Prints a Markdown table per study.
 """
 
@@ -29,6 +31,17 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 DENSITIES = ("low", "medium", "high")
+# the network sizes of --study model: width, GAT layers, heads, MLP hidden width
+MODELS = (
+    (32, 2, 2, 64),
+    (16, 2, 2, 64),
+    (32, 1, 2, 64),
+    (16, 1, 2, 64),
+    (16, 1, 2, 32),
+    (16, 2, 2, 32),
+    (24, 1, 2, 48),
+    (16, 1, 1, 32),
+)
 
 
 def scenarios(seed: int, n: int):
@@ -155,6 +168,22 @@ def main(argv: list[str] | None = None) -> int:
             base.replace(optimiser=dataclasses.replace(base.optimiser, patience=n, tol=t)),
         )
         for n, t in ((10, 1e-3), (5, 1e-3), (3, 1e-3), (5, 1e-2), (3, 1e-2))
+    ]
+    studies["lr"] = [
+        (
+            f"learning rate {lr:g}",
+            base.replace(optimiser=dataclasses.replace(base.optimiser, learning_rate=lr)),
+        )
+        for lr in (3e-3, 6e-3, 1e-2, 2e-2)
+    ]
+    studies["model"] = [
+        (
+            f"width {w}, {n} GAT layer{'s' * (n > 1)}, {h} heads, MLP {m}",
+            base.replace(
+                model=dataclasses.replace(base.model, width=w, layers=n, heads=h, mlp_hidden=m)
+            ),
+        )
+        for w, n, h, m in MODELS
     ]
     for name in args.study.split(","):
         print(f"### {name}\n\n{HEADER}\n|{'---|' * 10}")

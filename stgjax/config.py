@@ -69,9 +69,9 @@ class ModelConfig:
     """
 
     n_virtual: int = 9
-    width: int = 32
+    width: int = 16
     heads: int = 2
-    layers: int = 2
+    layers: int = 1
     mlp_hidden: int = 64
     attention: Literal["dense", "segment"] = "dense"
     logit_norm: float | None = 3.0
@@ -223,7 +223,7 @@ class PlannerConfig:
     dt: float = 0.1
     virtual_nodes: Literal["kinematic", "paper"] = "kinematic"
     jerk_max: float | None = None
-    comfort: float = 1e-3
+    comfort: float = 2e-3
     path_weight: float = 0.5
     model: ModelConfig = ModelConfig()
     potential: PotentialConfig = PotentialConfig()
