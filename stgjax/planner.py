@@ -340,9 +340,10 @@ def _optimise(
 
     _, (worst, _) = jax.eval_shape(evaluate, params, jnp.int32(0))
     worst = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), worst)
-    worst = worst.replace(params=params, loss=jnp.float32(jnp.inf), it=jnp.int32(-1))
-    history = jnp.full((o.iters,), jnp.nan, jnp.float32)
-    anchor = (jnp.float32(jnp.inf), jnp.bool_(False))
+    inf = jnp.full((), jnp.inf, worst.loss.dtype)  # float32, or float64 under x64
+    worst = worst.replace(params=params, loss=inf, it=jnp.int32(-1))
+    history = jnp.full((o.iters,), jnp.nan, worst.loss.dtype)
+    anchor = (inf, jnp.bool_(False))
     carry = (jnp.int32(0), params, opt_state, worst, history, anchor, jnp.int32(0))
     if differentiable:
         carry = jax.lax.fori_loop(0, o.iters, lambda _, c: step(c), carry)

@@ -17,6 +17,13 @@ TINY = SMALL.replace(
 CFG = TINY.replace(iters=5)
 
 
+def to_float64(tree):
+    """The tree with its floating-point leaves cast to float64 (under x64)."""
+    return jax.tree.map(
+        lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree
+    )
+
+
 def test_numbers_round_trip_and_static_ignores_them():
     cfg = CFG.with_numbers({"potential.b1": 50.0, "comfort": 2e-3, "optimiser.learning_rate": 1e-3})
     assert cfg.potential.b1 == 50.0 and cfg.comfort == 2e-3
@@ -59,16 +66,23 @@ def test_a_number_of_the_wrong_shape_is_named():
 
 
 def test_gradient_with_respect_to_a_constant_through_replan_matches_finite_differences():
-    sc = traffic_scenario(3)
-    cfg = SMALL.replace(iters=3)
-    params, opt_state = stgjax.init(sc, cfg, jax.random.key(0))
+    # in float64: in float32 the 3 Adam steps of 50 chained rollout steps make
+    # U_total(c1) rough at the 0.5% level (central differences with eps from
+    # 1e-3 to 3e-2 range over 78.5-79.7 around a gradient of 78.8), so a float32
+    # comparison tests the rounding, not the derivative
+    with jax.enable_x64(True):
+        sc = to_float64(traffic_scenario(3))
+        cfg = SMALL.replace(iters=3)
+        params, opt_state = to_float64(stgjax.init(sc, cfg, jax.random.key(0)))
 
-    def u_total(c1):
-        new = cfg.with_numbers({"potential.c1": c1})
-        return stgjax.replan(sc, new, params, opt_state, differentiable=True).loss
+        def u_total(c1):
+            new = cfg.with_numbers({"potential.c1": c1})
+            return stgjax.replan(sc, new, params, opt_state, differentiable=True).loss
 
-    grad = float(jax.grad(u_total)(jnp.float32(1.0)))
-    eps = 3e-3
-    fd = float((u_total(jnp.float32(1.0 + eps)) - u_total(jnp.float32(1.0 - eps))) / (2 * eps))
+        one = jnp.float64(1.0)
+        assert u_total(one).dtype == jnp.float64
+        grad = float(jax.grad(u_total)(one))
+        eps = 1e-4
+        fd = float((u_total(one + eps) - u_total(one - eps)) / (2 * eps))
     assert np.isfinite(grad) and grad != 0.0
-    assert grad == pytest.approx(fd, rel=1e-3)
+    assert grad == pytest.approx(fd, rel=1e-5)
