@@ -97,7 +97,7 @@ def test_plan_batch_equals_a_loop_of_plan():
         np.testing.assert_allclose(v.loss, one.loss, rtol=0.05)
 
 
-def test_empty_slots_and_slot_order_leave_the_plan_unchanged():
+def test_slot_order_and_empty_slots_change_nothing():
     sc = traffic_scenario(8, n_actors=6)
     base = stgjax.plan(sc, SMALL)
     rng = np.random.default_rng(0)
