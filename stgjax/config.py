@@ -216,6 +216,9 @@ class PlannerConfig:
         the path added to the objective, ``path_weight * sum_k d_k^2`` [1/m^2]:
         without it U_lat pushes the ego to the edge of its lane, away from the
         actors in the next lanes. DTT has no path to follow and ignores it.
+      safety: the safe distance to a lead (``stgjax.safety``): ``"rss"``
+        (default: the RSS distance with a response time and braking margins)
+        or ``"paper"`` (Routine 1's constant s_safe).
       model, potential, optimiser, tolerance: nested settings.
     """
 
@@ -225,6 +228,7 @@ class PlannerConfig:
     jerk_max: float | None = None
     comfort: float = 2e-3
     path_weight: float = 0.5
+    safety: Literal["rss", "paper"] = "rss"
     model: ModelConfig = ModelConfig()
     potential: PotentialConfig = PotentialConfig()
     optimiser: OptimiserConfig = OptimiserConfig()
@@ -250,6 +254,8 @@ class PlannerConfig:
         _positive(self, "path_weight", minimum=0.0)
         if self.jerk_max is not None and not (np.isfinite(self.jerk_max) and self.jerk_max > 0):
             raise ValueError(f"PlannerConfig.jerk_max={self.jerk_max} must be > 0 m/s^3 or None")
+        if self.safety not in ("rss", "paper"):
+            raise ValueError(f"PlannerConfig.safety={self.safety!r}: use 'rss' or 'paper'")
         if self.virtual_nodes not in ("kinematic", "paper"):
             raise ValueError(
                 f"PlannerConfig.virtual_nodes={self.virtual_nodes!r}: use 'kinematic' or 'paper'"

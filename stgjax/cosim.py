@@ -30,19 +30,19 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stgjax import frenet, planner
+from stgjax import control, frenet, planner, predict, safety
 from stgjax.config import PlannerConfig
 from stgjax.scenarios import generate, networks, simulate
 from stgjax.types import DEFAULT_CAR_SIZE, Scenario
 
 TTC_BOUND = 1.5  # s, nuPlan's time-to-collision bound
-Predictor = Callable[[np.ndarray, np.ndarray, int, float], np.ndarray]
+Predictor = predict.Predictor
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,19 +73,39 @@ class CosimConfig:
             raise ValueError(f"CosimConfig.around={self.around} must be > 0 m")
 
 
-def constant_velocity(sd: np.ndarray, speed: np.ndarray, horizon: int, dt: float) -> np.ndarray:
-    """The usual baseline prediction: every actor keeps its speed along the
-    path and its lateral offset.
+@dataclasses.dataclass(frozen=True)
+class Event:
+    """A scripted actor event of a closed-loop run.
 
-    Args:
-      sd: (n, 2) actor centres (s, d) now [m]; speed: (n,) along s [m/s].
-
-    Returns:
-      (horizon + 1, n, 2) predicted centres, row 0 = now.
+    Attributes:
+      time: when it starts, after the scenario's start [s].
+      kind: ``"brake"``: the ego's lead at that time (``safety.leads``) brakes
+        at ``decel`` down to ``speed`` and holds it (SUMO's own checks off for
+        it, so it brakes exactly so); ``"cut_in"``: the nearest actor ahead in
+        a lane next to the ego whose gap to the ego is within ``gap`` moves
+        into the ego's lane (SUMO's sublane change, its safety checks off).
+      decel: [m/s^2]; speed: the braking's final speed [m/s].
+      gap: (min, max) bumper-to-bumper gap of a cut-in [m].
     """
-    t = np.arange(horizon + 1)[:, None] * dt
-    s = sd[None, :, 0] + speed[None] * t
-    return np.stack([s, np.broadcast_to(sd[None, :, 1], s.shape)], -1)
+
+    time: float
+    kind: Literal["brake", "cut_in"] = "brake"
+    decel: float = 8.0
+    speed: float = 0.0
+    gap: tuple[float, float] = (5.0, 8.0)
+
+    def __post_init__(self):
+        if self.kind not in ("brake", "cut_in"):
+            raise ValueError(f"Event.kind={self.kind!r}: use 'brake' or 'cut_in'")
+        if not (np.isfinite(self.time) and self.time >= 0):
+            raise ValueError(f"Event.time={self.time} must be >= 0 s")
+        if not (np.isfinite(self.decel) and self.decel > 0):
+            raise ValueError(f"Event.decel={self.decel} must be > 0 m/s^2")
+        if not (np.isfinite(self.speed) and self.speed >= 0):
+            raise ValueError(f"Event.speed={self.speed} must be >= 0 m/s")
+        lo, hi = self.gap
+        if not 0 <= lo <= hi:
+            raise ValueError(f"Event.gap={self.gap} must be (min, max) with 0 <= min <= max")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,8 +123,15 @@ class Run:
       replans: (R,) step index of each (re)plan; cold: (R,) from scratch;
         feasible: (R,) feasible against the prediction; replan_ms: (R,).
       conflict: (R,) a plan feasible against the prediction met a real
-        conflict (overlap, or a lead's safety gap entered by the ego) in its
-        executed steps.
+        conflict (overlap, or the ego inside a lead's safe distance,
+        ``safety``) in its executed steps.
+      failsafe: (R,) the fail-safe (``control.safeguard``) replaced the plan.
+      ego_speed: (T+1,) the ego's speed as SUMO reports it [m/s].
+      events: one dict per scripted ``Event``: its kind and time, the actor
+        (None when no actor fitted), the step it engaged (the braking's start;
+        the first step the cut-in car is the ego's lead), the gap [m] and the
+        ego's and the actor's speeds [m/s] then, and whether braking at the
+        emergency ``limits.a_brake`` from then avoids a collision.
       dt: [s]; ended: why the run stopped ("duration", "end of road").
     """
 
@@ -121,6 +148,9 @@ class Run:
     feasible: np.ndarray
     replan_ms: np.ndarray
     conflict: np.ndarray
+    failsafe: np.ndarray
+    ego_speed: np.ndarray
+    events: tuple[dict, ...]
     dt: float
     ended: str
 
@@ -151,11 +181,9 @@ def _job(meta: dict) -> simulate.Job:
     return generate.job(meta["net_file"], route, meta["density"], meta["sumo_seed"])
 
 
-def _centres(
-    results: dict, ids: list[str]
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Context-subscription results -> centres (n, 2), speed (n,), heading
-    (n,) [rad, math convention], size (n, 2)."""
+def _centres(results: dict, ids: list[str]) -> dict[str, np.ndarray]:
+    """Context-subscription results -> centre (n, 2), speed (n,), accel (n,),
+    heading (n,) [rad, math convention], size (n, 2)."""
     from libsumo import constants as c
 
     rows = [results[i] for i in ids]
@@ -163,10 +191,13 @@ def _centres(
     angle = np.deg2rad(np.asarray([r[c.VAR_ANGLE] for r in rows], np.float64))
     size = np.asarray([(r[c.VAR_LENGTH], r[c.VAR_WIDTH]) for r in rows], np.float64).reshape(-1, 2)
     direction = np.stack([np.sin(angle), np.cos(angle)], -1)  # SUMO: 0 = north, clockwise
-    centre = front - direction * size[:, :1] / 2
-    heading = np.pi / 2 - angle
-    speed = np.asarray([r[c.VAR_SPEED] for r in rows], np.float64)
-    return centre, speed, heading, size
+    return dict(
+        centre=front - direction * size[:, :1] / 2,
+        speed=np.asarray([r[c.VAR_SPEED] for r in rows], np.float64),
+        accel=np.asarray([r[c.VAR_ACCELERATION] for r in rows], np.float64),
+        heading=np.pi / 2 - angle,
+        size=size,
+    )
 
 
 @functools.lru_cache(maxsize=1)
@@ -184,6 +215,112 @@ def _feasible_jit():
     return jax.jit(is_feasible, static_argnums=2)
 
 
+@dataclasses.dataclass
+class _Observation:
+    """The ego and the actors around it now, in the scenario's Frenet frame."""
+
+    ego_sd: np.ndarray  # (2,) [m]
+    ego_speed: float  # [m/s]
+    ids: list[str]
+    sd: np.ndarray  # (n, 2) [m]
+    along: np.ndarray  # (n,) speed along the path [m/s]
+    accel: np.ndarray  # (n,) acceleration along the path [m/s^2]
+    size: np.ndarray  # (n, 2) [m]
+
+
+def _observe(ego_id: str, path) -> _Observation:
+    import libsumo
+
+    v = libsumo.vehicle
+    to_frenet, _, heading_at = _frenet_fns()
+    ego = _centres({ego_id: v.getSubscriptionResults(ego_id)}, [ego_id])
+    ego_sd = np.asarray(to_frenet(jnp.asarray(ego["centre"], jnp.float32), path), np.float64)[0]
+    around = v.getContextSubscriptionResults(ego_id)
+    ids = sorted(i for i in around if i != ego_id)
+    if not ids:
+        empty = np.zeros(0)
+        return _Observation(
+            ego_sd, float(ego["speed"][0]), ids, np.zeros((0, 2)), empty, empty, np.zeros((0, 2))
+        )
+    a = _centres(around, ids)
+    sd = np.asarray(to_frenet(jnp.asarray(a["centre"], jnp.float32), path), np.float64)
+    cos = np.cos(a["heading"] - np.asarray(heading_at(jnp.asarray(sd[:, 0], jnp.float32), path)))
+    return _Observation(
+        ego_sd, float(ego["speed"][0]), ids, sd, a["speed"] * cos, a["accel"] * cos, a["size"]
+    )
+
+
+# --------------------------------------------------------------------------- events
+
+
+class _Events:
+    """Applies scripted ``Event``s to SUMO's vehicles, step by step, and
+    records what each met."""
+
+    def __init__(self, events, scenario: Scenario, dt: float):
+        self.events = tuple(events)
+        self.dt = dt
+        self.ego_size = np.asarray(scenario.ego_size, np.float64)
+        self.limits = scenario.limits
+        self.lane_width = float(scenario.lane_width)
+        self.records = [dict(kind=e.kind, time=e.time, actor=None) for e in self.events]
+        self.braking: dict[str, tuple[float, float]] = {}  # actor -> (decel, final speed)
+
+    def _path_actors(self, obs: _Observation) -> tuple[np.ndarray, np.ndarray]:
+        lead, gap = safety.leads(
+            jnp.asarray(obs.ego_sd, jnp.float32),
+            jnp.asarray(self.ego_size, jnp.float32),
+            jnp.asarray(obs.sd, jnp.float32),
+            jnp.asarray(obs.size, jnp.float32),
+            jnp.ones(len(obs.ids), bool),
+        )
+        return np.asarray(lead), np.asarray(gap, np.float64)
+
+    def _engage(self, rec: dict, i: int, gap: float, obs: _Observation, step: int) -> None:
+        v_e, v_a = obs.ego_speed, float(obs.along[i])
+        b = float(self.limits.a_brake)
+        if rec["kind"] == "brake":  # the lead stops: the ego must stop behind it
+            need = v_e**2 / (2 * b) - v_a**2 / (2 * float(self.limits.a_brake_lead))
+        else:  # the cut-in car holds its speed
+            need = max(v_e - v_a, 0.0) ** 2 / (2 * b)
+        rec.update(step=step, gap=gap, v_ego=v_e, v_actor=v_a, avoidable=bool(gap > need))
+
+    def step(self, k: int, obs: _Observation) -> None:
+        """Before SUMO's step k -> k+1, with the observation of step k."""
+        import libsumo
+
+        v = libsumo.vehicle
+        lead, gap = self._path_actors(obs) if obs.ids else (np.zeros(0, bool), np.zeros(0))
+        for e, rec in zip(self.events, self.records, strict=True):
+            started = k * self.dt >= e.time - 1e-9
+            if started and "started" not in rec:
+                rec["started"] = k
+                if e.kind == "brake" and lead.any():
+                    i = int(np.argmin(np.where(lead, gap, np.inf)))
+                    rec["actor"] = obs.ids[i]
+                    self.braking[obs.ids[i]] = (e.decel, e.speed)
+                    v.setSpeedMode(obs.ids[i], 0)
+                    v.setLaneChangeMode(obs.ids[i], 0)
+                    self._engage(rec, i, float(gap[i]), obs, k)
+                if e.kind == "cut_in" and obs.ids:
+                    dd = obs.sd[:, 1] - obs.ego_sd[1]
+                    side = (~lead) & (np.abs(dd) < 1.5 * self.lane_width) & (gap >= e.gap[0])
+                    side &= gap <= e.gap[1]
+                    if side.any():
+                        i = int(np.argmin(np.where(side, gap, np.inf)))
+                        rec["actor"] = obs.ids[i]
+                        v.setLaneChangeMode(obs.ids[i], 0)
+                        v.changeSublane(obs.ids[i], float(-dd[i]))
+            if e.kind == "cut_in" and rec["actor"] in obs.ids and "step" not in rec:
+                i = obs.ids.index(rec["actor"])
+                if lead[i]:
+                    self._engage(rec, i, float(gap[i]), obs, k)
+        for actor, (decel, final) in self.braking.items():
+            if actor in obs.ids:
+                now = float(obs.along[obs.ids.index(actor)])
+                v.setSpeed(actor, max(now - decel * self.dt, final))
+
+
 # --------------------------------------------------------------------------- planners
 
 
@@ -195,18 +332,22 @@ class _Policy:
         self.few = cfg.replace(iters=cc.replan_iters)
         self.params = self.opt_state = None
 
-    def __call__(self, scene: Scenario) -> tuple[np.ndarray, bool, bool]:
+    def plan(self, scene: Scenario) -> tuple[jax.Array, jax.Array, bool]:
         """(N+1, 2) positions, feasible against the prediction, from scratch."""
         from stgjax.baselines import frenet as mfp
 
         feasible = _feasible_jit()
         if callable(self.name):
-            pos = np.asarray(self.name(scene), np.float64)
-            return pos, bool(feasible(jnp.asarray(pos, jnp.float32), scene, self.cfg)), False
+            pos = jnp.asarray(np.asarray(self.name(scene), np.float64), jnp.float32)
+            if pos.shape != (self.cfg.horizon + 1, 2):
+                raise ValueError(
+                    f"the planner function returned shape {pos.shape}; it must return "
+                    f"({self.cfg.horizon + 1}, 2) Frenet positions"
+                )
+            return pos, feasible(pos, scene, self.cfg), False
         if self.name == "MFP":
             p = mfp.frenet_plan(scene, self.cfg)
-            ok = bool(feasible(p.positions, scene, self.cfg)) and bool(p.found)
-            return np.asarray(p.positions, np.float64), ok, False
+            return p.positions, feasible(p.positions, scene, self.cfg) & p.found, False
         p = None
         if self.params is not None:
             p = planner.replan(scene, self.few, self.params, self.opt_state)
@@ -215,7 +356,14 @@ class _Policy:
             self.key, sub = jax.random.split(self.key)
             p = planner.plan(scene, self.cfg, sub)
         self.params, self.opt_state = p.params, p.opt_state
-        return np.asarray(p.positions, np.float64), bool(p.feasible), cold
+        return p.positions, p.feasible, cold
+
+    def __call__(self, scene: Scenario) -> tuple[np.ndarray, bool, bool, bool]:
+        """(N+1, 2) positions to execute, the plan was feasible, from scratch,
+        the fail-safe took over (``control.safeguard``)."""
+        pos, ok, cold = self.plan(scene)
+        safe, failsafe = control.safeguard(pos, ok, scene, self.cfg)
+        return np.asarray(safe, np.float64), bool(ok), cold, bool(failsafe)
 
 
 def run(
@@ -225,7 +373,8 @@ def run(
     cc: CosimConfig | None = None,
     key: jax.Array | None = None,
     *,
-    predictor: Predictor = constant_velocity,
+    predictor: Predictor = predict.constant_acceleration,
+    events: tuple[Event, ...] = (),
 ) -> Run:
     """Drives ``scenario``'s ego in closed loop in SUMO (see the module docstring).
 
@@ -236,12 +385,15 @@ def run(
       cfg: the planner's config (default ``PlannerConfig()``).
       cc: the run's ``CosimConfig``.
       key: PRNG key of STG's plans from scratch.
-      predictor: ``(sd (n, 2), speed (n,), horizon, dt) -> (N+1, n, 2)``.
+      predictor: ``predict.Predictor``, ``(sd (n, 2), speed (n,), accel (n,),
+        horizon, dt) -> (N+1, n, 2)``; the measured acceleration by default.
+      events: scripted actor events (``Event``).
 
     Raises:
       ValueError: a scenario without its SUMO origin, an unknown planner, an
         ego that is not in the simulation at the scenario's start, a network
-        without the route, or a libsumo simulation already running here.
+        without the route, a run shorter than one step, or a libsumo
+        simulation already running here.
     """
     import libsumo
     import sumolib
@@ -251,10 +403,16 @@ def run(
     cc = CosimConfig() if cc is None else cc
     if not (callable(planner_name) or planner_name in ("STG", "MFP", "SL2015")):
         raise ValueError(f"planner={planner_name!r}: use 'STG', 'MFP', 'SL2015' or a function")
+    if not all(isinstance(e, Event) for e in events):
+        raise ValueError("events must be a tuple of stgjax.cosim.Event")
     planner.check_inputs(scenario, cfg, batched=False)
     meta = _origin(scenario)
     if cc.execute > cfg.horizon:
         raise ValueError(f"CosimConfig.execute={cc.execute} exceeds the horizon {cfg.horizon}")
+    dt = cfg.dt
+    steps = int(round(cc.duration / dt))
+    if steps < 1:
+        raise ValueError(f"CosimConfig.duration={cc.duration} s is shorter than one step of {dt} s")
     if libsumo.simulation.isLoaded():
         raise ValueError(
             "a libsumo simulation is already running in this process (one per process)"
@@ -262,12 +420,9 @@ def run(
     job = _job(meta)
     net = sumolib.net.readNet(job.net_file)
     route_length = sum(net.getEdge(e).getLength() for e in job.route)
-    to_frenet, to_xy, heading_at = _frenet_fns()
     path = scenario.reference_path
     path_end = float(np.asarray(path.s)[np.asarray(path.valid)][-1])
-    dt, n = cfg.dt, cfg.horizon
     ego_id = meta["ego_id"]
-    steps = int(round(cc.duration / dt))
     k0 = int(round(meta["t0"] / simulate.STEP))
     name = (
         planner_name
@@ -279,11 +434,8 @@ def run(
         if planner_name == "SL2015"
         else _Policy(planner_name, cfg, cc, planner.default_key(key))
     )
-    ego_len = float(scenario.ego_size[0])
-
-    positions, commanded, speeds, seen, collided = [], [], [], [], []
-    replans, colds, feas, times, conflicts = [], [], [], [], []
-    ended = "duration"
+    script = _Events(events, scenario, dt)
+    rec = _Recorder()
     with tempfile.TemporaryDirectory() as tmp:
         routes = Path(tmp) / "r.rou.xml"
         routes.write_text(simulate.routes_xml(job, route_length))
@@ -298,159 +450,177 @@ def run(
                     "scenario's meta does not match its SUMO run"
                 )
             v = libsumo.vehicle
-            variables = [c.VAR_POSITION, c.VAR_SPEED, c.VAR_ANGLE, c.VAR_LENGTH, c.VAR_WIDTH]
+            variables = [
+                c.VAR_POSITION,
+                c.VAR_SPEED,
+                c.VAR_ACCELERATION,
+                c.VAR_ANGLE,
+                c.VAR_LENGTH,
+                c.VAR_WIDTH,
+            ]
             v.subscribeContext(ego_id, c.CMD_GET_VEHICLE_VARIABLE, cc.around, variables)
             v.subscribe(ego_id, variables)
             if policy is not None:
                 v.setSpeedMode(ego_id, 0)
                 v.setLaneChangeMode(ego_id, 0)
-            state = np.asarray(scenario.ego, np.float64)  # (s, d, s_dot, d_dot)
-            accel = np.asarray(scenario.ego_accel, np.float64)
-            plan_pos = None
-            k = 0
-
-            def observe():
-                ego_row = v.getSubscriptionResults(ego_id)
-                xy, spd, _, _ = _centres({ego_id: ego_row}, [ego_id])
-                around = v.getContextSubscriptionResults(ego_id)
-                ids = sorted(i for i in around if i != ego_id)
-                sd_ego = np.asarray(to_frenet(jnp.asarray(xy, jnp.float32), path), np.float64)[0]
-                if not ids:
-                    return (
-                        sd_ego,
-                        float(spd[0]),
-                        ids,
-                        np.zeros((0, 2)),
-                        np.zeros(0),
-                        np.zeros((0, 2)),
-                        np.zeros(0),
-                    )
-                cen, sp, head, size = _centres(around, ids)
-                sd = np.asarray(to_frenet(jnp.asarray(cen, jnp.float32), path), np.float64)
-                path_head = np.asarray(heading_at(jnp.asarray(sd[:, 0], jnp.float32), path))
-                along = sp * np.cos(head - path_head)
-                return sd_ego, float(spd[0]), ids, sd, along, size, sp
-
-            # the first state: the scenario's (subscriptions report at once)
-            sd_ego, spd, ids, sd, along, size, _ = observe()
-            state = np.array([sd_ego[0], sd_ego[1], spd, 0.0])
-            positions.append(sd_ego)
-            commanded.append(sd_ego)
-            seen.append(dict(zip(ids, map(tuple, sd), strict=True)))
-            speeds.append(dict(zip(ids, along.tolist(), strict=True)))
-            sizes = dict(zip(ids, map(tuple, size), strict=True))
-            while k < steps:
-                if state[0] + state[2] * n * dt > path_end or ego_id not in v.getIDList():
-                    ended = "end of road"
-                    break
-                if policy is not None:
-                    scene = _scene(scenario, state, accel, sd, along, size, predictor, n, dt)
-                    t0 = time.perf_counter()
-                    plan_pos, ok, cold = policy(scene)
-                    times.append(1e3 * (time.perf_counter() - t0))
-                    replans.append(k)
-                    colds.append(cold)
-                    feas.append(ok)
-                conflict = False
-                for j in range(1, cc.execute + 1):
-                    if k >= steps:
-                        break
-                    if policy is not None:
-                        target = plan_pos[j]
-                        vel = (plan_pos[j] - plan_pos[j - 1]) / dt
-                        s_head = float(heading_at(jnp.float32(target[0]), path))
-                        theta = s_head + np.arctan2(vel[1], max(vel[0], 1e-3))
-                        centre = np.asarray(
-                            to_xy(jnp.asarray(target, jnp.float32), path), np.float64
-                        )
-                        front = centre + np.array([np.cos(theta), np.sin(theta)]) * ego_len / 2
-                        angle = float(np.degrees(np.pi / 2 - theta) % 360.0)
-                        v.moveToXY(
-                            ego_id,
-                            "",
-                            -1,
-                            float(front[0]),
-                            float(front[1]),
-                            angle=angle,
-                            keepRoute=2,
-                        )
-                        v.setSpeed(ego_id, float(np.hypot(*vel)))
-                    libsumo.simulationStep()
-                    k += 1
-                    collided.append(ego_id in libsumo.simulation.getCollidingVehiclesIDList())
-                    if ego_id not in v.getIDList():
-                        ended = "end of road"
-                        break
-                    sd_ego, spd, ids, sd, along, size, _ = observe()
-                    positions.append(sd_ego)
-                    commanded.append(plan_pos[j] if policy is not None else sd_ego)
-                    seen.append(dict(zip(ids, map(tuple, sd), strict=True)))
-                    speeds.append(dict(zip(ids, along.tolist(), strict=True)))
-                    sizes.update(zip(ids, map(tuple, size), strict=True))
-                    if policy is not None:
-                        conflict |= _conflict(positions[-1], sd, size, scenario, cfg)
-                if ended != "duration":
-                    break
-                if policy is not None:
-                    conflicts.append(conflict and feas[-1])
-                    j = min(j, cc.execute)
-                    vel = (plan_pos[j] - plan_pos[j - 1]) / dt
-                    prev = (plan_pos[j - 1] - plan_pos[j - 2]) / dt if j >= 2 else state[2:]
-                    state = np.array([plan_pos[j, 0], plan_pos[j, 1], vel[0], vel[1]])
-                    accel = (vel - prev) / dt
-                else:
-                    prev_speed = state[2]
-                    state = np.array([sd_ego[0], sd_ego[1], spd, 0.0])
-                    accel = np.array([(spd - prev_speed) / dt, 0.0])
+            ended = _loop(
+                rec, policy, script, scenario, cfg, cc, ego_id, path, path_end, steps, predictor
+            )
         finally:
             libsumo.close()
-    all_ids = tuple(sorted({i for row in seen for i in row}))
-    slot = {i: m for m, i in enumerate(all_ids)}
-    actors = np.full((len(seen), len(all_ids), 2), np.nan)
-    actor_speed = np.full((len(seen), len(all_ids)), np.nan)
-    for t, (row, sp_row) in enumerate(zip(seen, speeds, strict=True)):
-        for i, xy in row.items():
-            actors[t, slot[i]] = xy
-            actor_speed[t, slot[i]] = sp_row[i]
-    return Run(
-        planner=name,
-        positions=np.asarray(positions),
-        commanded=np.asarray(commanded),
-        actors=actors,
-        actor_ids=all_ids,
-        actor_size=np.asarray([sizes[i] for i in all_ids]).reshape(-1, 2),
-        actor_speed=actor_speed,
-        sumo_collision=np.asarray(collided, bool),
-        replans=np.asarray(replans, int),
-        cold=np.asarray(colds, bool),
-        feasible=np.asarray(feas, bool),
-        replan_ms=np.asarray(times),
-        conflict=np.asarray(conflicts, bool),
-        dt=dt,
-        ended=ended,
+    return rec.run(name, dt, ended, script.records)
+
+
+class _Recorder:
+    """What a run saw, step by step; ``run`` packs it into a ``Run``."""
+
+    def __init__(self):
+        self.positions, self.commanded, self.speed = [], [], []
+        self.seen, self.speeds, self.sizes, self.collided = [], [], {}, []
+        self.replans, self.cold, self.feasible, self.ms = [], [], [], []
+        self.conflict, self.failsafe = [], []
+
+    def observed(self, obs: _Observation, commanded: np.ndarray) -> None:
+        self.positions.append(obs.ego_sd)
+        self.commanded.append(commanded)
+        self.speed.append(obs.ego_speed)
+        self.seen.append(dict(zip(obs.ids, map(tuple, obs.sd), strict=True)))
+        self.speeds.append(dict(zip(obs.ids, obs.along.tolist(), strict=True)))
+        self.sizes.update(zip(obs.ids, map(tuple, obs.size), strict=True))
+
+    def run(self, name: str, dt: float, ended: str, events: list[dict]) -> Run:
+        all_ids = tuple(sorted({i for row in self.seen for i in row}))
+        slot = {i: m for m, i in enumerate(all_ids)}
+        actors = np.full((len(self.seen), len(all_ids), 2), np.nan)
+        actor_speed = np.full((len(self.seen), len(all_ids)), np.nan)
+        for t, (row, sp_row) in enumerate(zip(self.seen, self.speeds, strict=True)):
+            for i, xy in row.items():
+                actors[t, slot[i]] = xy
+                actor_speed[t, slot[i]] = sp_row[i]
+        return Run(
+            planner=name,
+            positions=np.asarray(self.positions),
+            commanded=np.asarray(self.commanded),
+            actors=actors,
+            actor_ids=all_ids,
+            actor_size=np.asarray([self.sizes[i] for i in all_ids]).reshape(-1, 2),
+            actor_speed=actor_speed,
+            sumo_collision=np.asarray(self.collided, bool),
+            replans=np.asarray(self.replans, int),
+            cold=np.asarray(self.cold, bool),
+            feasible=np.asarray(self.feasible, bool),
+            replan_ms=np.asarray(self.ms),
+            conflict=np.asarray(self.conflict, bool),
+            failsafe=np.asarray(self.failsafe, bool),
+            ego_speed=np.asarray(self.speed),
+            events=tuple(events),
+            dt=dt,
+            ended=ended,
+        )
+
+
+def _move_ego(ego_id: str, plan_pos: np.ndarray, j: int, path, ego_len: float, dt: float):
+    """Puts SUMO's ego at step j of the plan: position, heading and speed."""
+    import libsumo
+
+    _, to_xy, heading_at = _frenet_fns()
+    target = plan_pos[j]
+    vel = (plan_pos[j] - plan_pos[j - 1]) / dt
+    s_head = float(heading_at(jnp.float32(target[0]), path))
+    theta = s_head + np.arctan2(vel[1], max(vel[0], 1e-3))
+    centre = np.asarray(to_xy(jnp.asarray(target, jnp.float32), path), np.float64)
+    front = centre + np.array([np.cos(theta), np.sin(theta)]) * ego_len / 2
+    angle = float(np.degrees(np.pi / 2 - theta) % 360.0)
+    libsumo.vehicle.moveToXY(
+        ego_id, "", -1, float(front[0]), float(front[1]), angle=angle, keepRoute=2
     )
+    libsumo.vehicle.setSpeed(ego_id, float(np.hypot(*vel)))
+
+
+def _loop(rec, policy, script, scenario, cfg, cc, ego_id, path, path_end, steps, predictor) -> str:
+    """The closed loop proper: observe, (re)plan, move, step; returns why it ended."""
+    import libsumo
+
+    v = libsumo.vehicle
+    dt, n = cfg.dt, cfg.horizon
+    ego_len = float(scenario.ego_size[0])
+    obs = _observe(ego_id, path)  # the first state: the scenario's (subscriptions report at once)
+    state = np.array([obs.ego_sd[0], obs.ego_sd[1], obs.ego_speed, 0.0])
+    accel = np.asarray(scenario.ego_accel, np.float64)
+    rec.observed(obs, obs.ego_sd)
+    plan_pos = None
+    k = 0
+    while k < steps:
+        if state[0] + state[2] * n * dt > path_end or ego_id not in v.getIDList():
+            return "end of road"
+        if policy is not None:
+            scene = _scene(scenario, state, accel, obs, predictor, n, dt)
+            t0 = time.perf_counter()
+            plan_pos, ok, cold, failsafe = policy(scene)
+            rec.ms.append(1e3 * (time.perf_counter() - t0))
+            rec.replans.append(k)
+            rec.cold.append(cold)
+            rec.feasible.append(ok)
+            rec.failsafe.append(failsafe)
+        conflict = False
+        for j in range(1, cc.execute + 1):
+            if k >= steps:
+                break
+            script.step(k, obs)
+            if policy is not None:
+                _move_ego(ego_id, plan_pos, j, path, ego_len, dt)
+            libsumo.simulationStep()
+            k += 1
+            rec.collided.append(ego_id in libsumo.simulation.getCollidingVehiclesIDList())
+            if ego_id not in v.getIDList():
+                return "end of road"
+            obs = _observe(ego_id, path)
+            rec.observed(obs, plan_pos[j] if policy is not None else obs.ego_sd)
+            if policy is not None:
+                conflict |= _conflict(obs, scenario, cfg)
+        if policy is not None:
+            rec.conflict.append(conflict and rec.feasible[-1] and not rec.failsafe[-1])
+            j = min(j, cc.execute)
+            vel = (plan_pos[j] - plan_pos[j - 1]) / dt
+            prev = (plan_pos[j - 1] - plan_pos[j - 2]) / dt if j >= 2 else state[2:]
+            state = np.array([plan_pos[j, 0], plan_pos[j, 1], vel[0], vel[1]])
+            accel = (vel - prev) / dt
+        else:
+            prev_speed = state[2]
+            state = np.array([obs.ego_sd[0], obs.ego_sd[1], obs.ego_speed, 0.0])
+            accel = np.array([(obs.ego_speed - prev_speed) / dt, 0.0])
+    return "duration"
 
 
 def _scene(
-    template: Scenario, state, accel, sd, along, size, predictor, n: int, dt: float
+    template: Scenario, state, accel, obs: _Observation, predictor, n: int, dt: float
 ) -> Scenario:
-    """The planner's scenario now: the ego's state, the actors as predicted."""
+    """The planner's scenario now: the ego's state, the nearest ``max_actors``
+    actors as predicted."""
     a = template.max_actors
+    sd = obs.sd
     order = np.argsort(np.abs(sd[:, 0] - state[0]))[:a] if len(sd) else np.zeros(0, int)
-    sd, along, size = sd[order], along[order], size[order]
+    sd, along, acc, size = sd[order], obs.along[order], obs.accel[order], obs.size[order]
     m = len(order)
-    pred = predictor(sd, along, n, dt) if m else np.zeros((n + 1, 0, 2))
     actors = np.zeros((n + 1, a, 2), np.float32)
-    actors[:, :m] = pred
     speed = np.zeros((n + 1, a), np.float32)
-    speed[:, :m] = np.gradient(pred[..., 0], dt, axis=0) if m else 0.0
+    if m:
+        pred = np.asarray(predictor(sd, along, acc, n, dt), np.float32)
+        if pred.shape != (n + 1, m, 2):
+            name = getattr(predictor, "__name__", "predictor")
+            raise ValueError(
+                f"predictor {name} returned shape {pred.shape} for {m} actors; it must "
+                f"return ({n + 1}, {m}, 2) = (horizon + 1, actors, (s, d))"
+            )
+        actors[:, :m] = pred
+        speed[:, :m] = np.asarray(predict.speeds(jnp.asarray(pred), dt))
     valid = np.zeros((n + 1, a), bool)
     valid[:, :m] = True
     sizes = np.tile(np.float32(DEFAULT_CAR_SIZE), (a, 1))
     sizes[:m] = size
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     return template.replace(
-        ego=f32(state),
+        ego=f32(np.asarray([state[0], state[1], max(state[2], 0.0), state[3]])),
         ego_accel=f32(accel),
         actors=f32(actors),
         actor_speed=f32(speed),
@@ -462,38 +632,63 @@ def _scene(
     )
 
 
-def _conflict(ego_sd, sd, size, scenario: Scenario, cfg: PlannerConfig) -> bool:
-    """The ego overlaps an actor, or is inside a same-lane lead's safety gap."""
-    if not len(sd):
+def _lead_gaps(ego_sd, ego_size, sd, size) -> tuple[np.ndarray, np.ndarray]:
+    """``safety.leads`` on host arrays of any leading shape: (lead, gap)."""
+    valid = np.isfinite(sd[..., 0])
+    lead, gap = safety.leads(
+        jnp.asarray(np.nan_to_num(ego_sd), jnp.float32),
+        jnp.asarray(ego_size, jnp.float32),
+        jnp.asarray(np.nan_to_num(sd, nan=-1e6), jnp.float32),
+        jnp.asarray(size, jnp.float32),
+        jnp.asarray(valid),
+    )
+    return np.asarray(lead) & valid, np.asarray(gap, np.float64)
+
+
+def _conflict(obs: _Observation, scenario: Scenario, cfg: PlannerConfig) -> bool:
+    """The ego overlaps an actor, or is inside a lead's safe distance (``safety``)."""
+    if not len(obs.sd):
         return False
     ego_size = np.asarray(scenario.ego_size, np.float64)
-    reach = (ego_size + size) / 2
-    delta = sd - ego_sd
+    reach = (ego_size + obs.size) / 2
+    delta = obs.sd - obs.ego_sd
     overlap = np.any((np.abs(delta[:, 0]) < reach[:, 0]) & (np.abs(delta[:, 1]) < reach[:, 1]))
-    lead = (delta[:, 0] > 0) & (np.abs(delta[:, 1]) < reach[:, 1])
-    gap = delta[:, 0] - reach[:, 0]
-    s_safe = float(scenario.limits.s_safe)
-    return bool(overlap or np.any(lead & (gap < s_safe)))
+    lead, gap = _lead_gaps(obs.ego_sd, ego_size, obs.sd, obs.size)
+    inside = np.asarray(
+        safety.inside(
+            jnp.asarray(gap, jnp.float32),
+            jnp.float32(obs.ego_speed),
+            jnp.asarray(obs.along, jnp.float32),
+            scenario.limits,
+            cfg.safety,
+        )
+    )
+    return bool(overlap or np.any(lead & inside))
 
 
 # --------------------------------------------------------------------------- metrics
 
 
-def score(r: Run, scenario: Scenario) -> dict[str, float]:
+def score(r: Run, scenario: Scenario, rule: safety.Rule = "rss") -> dict[str, float]:
     """Closed-loop metrics of a run (nuPlan's names where they mean the same).
+
+    "Lead" and "safe distance" are ``stgjax.safety``'s (``rule``), as in the
+    planner and its feasibility test.
 
     Returns:
       collision_sumo (SUMO's own detection), collision (rectangle overlap in
       the Frenet frame; nuPlan: no_ego_at_fault_collisions, here any),
-      ttc_min [s] and time_ttc_below_1_5_s [s] (nuPlan:
-      time_to_collision_within_bound), time_in_safety_gap [s], progress [m]
-      (nuPlan: ego_progress_along_expert_route, here along the path),
-      discomfort [m/s^3] (the paper's mean |jerk|), max_accel_long,
-      max_accel_lat [m/s^2], max_jerk [m/s^3] (nuPlan: ego_is_comfortable),
-      lane_offset [m] (mean |d - nearest lane centre|), lane_changes,
-      fallbacks (warm replans replaced by plans from scratch), conflicts
-      (plans feasible against the prediction that met a real conflict),
-      driven_s [s].
+      ttc_min [s] to a lead and time_ttc_below_1_5_s [s] (nuPlan:
+      time_to_collision_within_bound), time_in_safety_gap [s] (inside a
+      lead's safe distance), progress [m] (nuPlan:
+      ego_progress_along_expert_route, here along the path), discomfort
+      [m/s^3] (the paper's mean |jerk|), max_accel_long, max_accel_lat
+      [m/s^2], max_jerk [m/s^3] (nuPlan: ego_is_comfortable), lane_offset [m]
+      (mean |d - nearest lane centre|), lane_changes, fallbacks (warm replans
+      replaced by plans from scratch), failsafes (replans the fail-safe took
+      over), emergency_steps (steps braking harder than Routine 1's doubled
+      2 a_max_long), conflicts (plans feasible against the prediction that met
+      a real conflict), driven_s [s].
     """
     dt = r.dt
     pos = r.positions
@@ -509,24 +704,33 @@ def score(r: Run, scenario: Scenario) -> dict[str, float]:
         & (np.abs(np.nan_to_num(delta[..., 0], nan=1e9)) < reach[:, 0])
         & (np.abs(np.nan_to_num(delta[..., 1], nan=1e9)) < reach[:, 1])
     )
-    ahead = (
-        near
-        & (np.nan_to_num(delta[..., 0], nan=-1) > 0)
-        & (np.abs(np.nan_to_num(delta[..., 1], nan=1e9)) < reach[:, 1])
-    )
-    gap = np.nan_to_num(delta[..., 0], nan=1e9) - reach[:, 0]
-    ego_speed = np.concatenate([[vel[0, 0] if len(vel) else 0.0], vel[:, 0]])
-    closing = ego_speed[:, None] - np.nan_to_num(r.actor_speed)
-    ttc = np.where(
-        ahead & (closing > 0), np.maximum(gap, 0) / np.where(closing > 0, closing, 1), np.inf
-    )
-    ttc_t = ttc.min(axis=1) if ttc.size else np.full(len(pos), np.inf)
-    s_safe = float(scenario.limits.s_safe)
-    in_gap = (ahead & (gap < s_safe)).any(axis=1) if ahead.size else np.zeros(len(pos), bool)
+    speed = r.ego_speed
+    if len(r.actor_ids):
+        lead, gap = _lead_gaps(pos, ego_size, r.actors, r.actor_size)
+        v_lead = np.nan_to_num(r.actor_speed)
+        inside = np.asarray(
+            safety.inside(
+                jnp.asarray(gap, jnp.float32),
+                jnp.asarray(speed[:, None], jnp.float32),
+                jnp.asarray(v_lead, jnp.float32),
+                scenario.limits,
+                rule,
+            )
+        )
+        closing = speed[:, None] - v_lead
+        ttc = np.where(
+            lead & (closing > 0), np.maximum(gap, 0) / np.where(closing > 0, closing, 1), np.inf
+        )
+        ttc_t = ttc.min(axis=1)
+        in_gap = (lead & inside).any(axis=1)
+    else:
+        ttc_t = np.full(len(pos), np.inf)
+        in_gap = np.zeros(len(pos), bool)
     centres = np.asarray(scenario.lane_centers)[np.asarray(scenario.lane_valid)]
     lane = np.argmin(np.abs(pos[:, 1:2] - centres[None]), axis=1)
     offset = np.abs(pos[:, 1] - centres[lane])
     jn = np.linalg.norm(jerk, axis=-1)
+    hard = 2 * float(scenario.limits.a_max_long) + 0.1
     return dict(
         collision_sumo=bool(r.sumo_collision.any()),
         collision=bool(overlap.any()),
@@ -541,6 +745,8 @@ def score(r: Run, scenario: Scenario) -> dict[str, float]:
         lane_offset=float(offset.mean()),
         lane_changes=int(np.sum(np.diff(lane) != 0)),
         fallbacks=int(np.sum(r.cold[1:])) if r.cold.size else 0,
+        failsafes=int(np.sum(r.failsafe)),
+        emergency_steps=int(np.sum(acc[:, 0] < -hard)) if acc.size else 0,
         conflicts=int(np.sum(r.conflict)),
         driven_s=float((len(pos) - 1) * dt),
     )

@@ -58,7 +58,7 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
     tol = cfg.tolerance
 
     def step(pos, v, act, spd, val, v_next, a_next, pos_next):
-        c = behavior.constraints_at(pos, act, spd, val, scenario)
+        c = behavior.constraints_at(pos, act, spd, val, scenario, ego_speed=v[0], rule=cfg.safety)
         lo, hi = graph.longitudinal_window(v[0], c, scenario.task, cfg.dt)
         speed_bad = (v_next[0] < lo - tol.speed) | (v_next[0] > hi + tol.speed)
         long_bad = (a_next[0] > c.s_ddot_acc_max + tol.accel) | (

@@ -132,7 +132,9 @@ def _rollout(
 
     def step(state, xs):
         act, spd, val, act_next, val_next, probe = xs
-        c = behavior.constraints_at(state[:2], act, spd, val, scenario)
+        c = behavior.constraints_at(
+            state[:2], act, spd, val, scenario, ego_speed=state[2], rule=cfg.safety
+        )
         v_s, v_d = graph.virtual_nodes(state, c, scenario, cfg)
         g = graph.build_graph(state[:4], act_next, val_next, v_s, v_d, cfg.dt)
         if probe is None:
@@ -246,7 +248,13 @@ def _first_graph(scenario: Scenario, cfg: PlannerConfig) -> tuple[Any, jax.Array
     shifted, _ = _shift(scenario)
     state = shifted.ego
     c = behavior.constraints_at(
-        state[:2], shifted.actors[0], shifted.actor_speed[0], shifted.actor_valid[0], shifted
+        state[:2],
+        shifted.actors[0],
+        shifted.actor_speed[0],
+        shifted.actor_valid[0],
+        shifted,
+        ego_speed=state[2],
+        rule=cfg.safety,
     )
     v_s, v_d = graph.virtual_nodes(state, c, shifted, cfg)
     g = graph.build_graph(state, shifted.actors[1], shifted.actor_valid[1], v_s, v_d, cfg.dt)

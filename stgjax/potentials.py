@@ -100,9 +100,12 @@ def trajectory_potentials(
       (U_o, U_v), each (N,).
     """
     speed = jnp.diff(positions[:, 0]) / cfg.dt  # s_dot at k = 1..N
+    speed_k = jnp.concatenate([scenario.ego[2:3], speed[:-1]])  # s_dot at k = 0..N-1
 
-    def one(k_pos, k_act, k_spd, k_val, next_act, next_val, next_pos, next_speed):
-        c = behavior.constraints_at(k_pos, k_act, k_spd, k_val, scenario)
+    def one(k_pos, k_act, k_spd, k_val, next_act, next_val, next_pos, next_speed, k_speed):
+        c = behavior.constraints_at(
+            k_pos, k_act, k_spd, k_val, scenario, ego_speed=k_speed, rule=cfg.safety
+        )
         _, hi = behavior.speed_window(c, scenario.task)
         return step_potentials(
             next_pos, next_speed, hi, next_act, next_val, reach(scenario), cfg.potential
@@ -117,6 +120,7 @@ def trajectory_potentials(
         scenario.actor_valid[1:],
         positions[1:],
         speed,
+        speed_k,
     )
 
 

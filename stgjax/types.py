@@ -17,6 +17,7 @@ The configs are in ``config``, the host builders in ``builders``.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from typing import Any
 
@@ -52,7 +53,19 @@ class Limits:
       v_max, v_min: road speed limits [m/s].
       v_rec: recommended speed [m/s] (the FSPS target).
       a_max_long, a_max_lat: comfort accelerations [m/s^2].
-      s_safe: safety gap to the lead / rear actor, bumper to bumper [m].
+      s_safe: the paper's safety gap to the lead / rear actor, bumper to
+        bumper [m] (``safety`` rule ``"paper"``).
+      t_response: rho, the response time of the RSS safe distance [s]: the
+        closed loop replans every 0.5 s, so a lead's braking is seen and
+        answered within it.
+      a_brake: the ego's braking the safe distance counts on [m/s^2]: the
+        fail-safe's emergency deceleration, 8 m/s^2, in the range of automatic
+        emergency braking on a dry road.
+      a_brake_lead: a lead's maximum braking [m/s^2], 8 m/s^2 (SUMO's
+        default emergencyDecel of a passenger car is 9; 8 is the stress
+        events' braking).
+      s_stop: the standstill gap of the safe distance [m], SUMO's default
+        minGap 2.5 m.
     """
 
     v_max: jax.Array
@@ -61,6 +74,10 @@ class Limits:
     a_max_long: jax.Array
     a_max_lat: jax.Array
     s_safe: jax.Array
+    t_response: jax.Array
+    a_brake: jax.Array
+    a_brake_lead: jax.Array
+    s_stop: jax.Array
 
     @classmethod
     def create(
@@ -71,6 +88,10 @@ class Limits:
         a_max_long: float = 3.0,
         a_max_lat: float = 1.5,
         s_safe: float = 10.0,
+        t_response: float = 0.5,
+        a_brake: float = 8.0,
+        a_brake_lead: float = 8.0,
+        s_stop: float = 2.5,
     ) -> Limits:
         """Validated limits; ``v_rec`` defaults to ``v_max``."""
         v_rec = v_max if v_rec is None else v_rec
@@ -81,18 +102,25 @@ class Limits:
             a_max_long=a_max_long,
             a_max_lat=a_max_lat,
             s_safe=s_safe,
+            t_response=t_response,
+            a_brake=a_brake,
+            a_brake_lead=a_brake_lead,
+            s_stop=s_stop,
         )
         for name, value in values.items():
             if not np.isfinite(value):
                 raise ValueError(f"limits.{name}={value} must be finite")
             if value < 0:
                 raise ValueError(f"limits.{name}={value} must be >= 0")
-        for name in ("v_max", "a_max_long", "a_max_lat"):
+        for name in ("v_max", "a_max_long", "a_max_lat", "a_brake", "a_brake_lead"):
             if values[name] <= 0:
                 raise ValueError(f"limits.{name}={values[name]} must be > 0")
         if v_min > v_max:
             raise ValueError(f"limits.v_min={v_min} exceeds limits.v_max={v_max}: swap them")
         return cls(**{k: jnp.float32(v) for k, v in values.items()})
+
+
+LIMIT_FIELDS = tuple(f.name for f in dataclasses.fields(Limits))
 
 
 @flax.struct.dataclass
@@ -194,7 +222,7 @@ class Scenario:
             got = np.shape(getattr(self, name))
             if got != shape:
                 raise ValueError(f"Scenario.{name} has shape {got}, expected {shape}")
-        for name in ("v_max", "v_min", "v_rec", "a_max_long", "a_max_lat", "s_safe"):
+        for name in LIMIT_FIELDS:
             got = np.shape(getattr(self.limits, name))
             if got != lead:
                 raise ValueError(f"Scenario.limits.{name} has shape {got}, expected {lead}")
@@ -261,7 +289,7 @@ class Scenario:
         lim = jax.tree.map(np.asarray, self.limits)
         if np.any(lim.v_min > lim.v_max):
             raise ValueError("Scenario.limits.v_min exceeds limits.v_max: swap them")
-        for name in ("v_max", "v_min", "v_rec", "a_max_long", "a_max_lat", "s_safe"):
+        for name in LIMIT_FIELDS:
             value = getattr(lim, name)
             if not np.all(np.isfinite(value)) or np.any(value < 0):
                 raise ValueError(f"Scenario.limits.{name} must be finite and >= 0")

@@ -1,5 +1,7 @@
 """Routine 1 (paper appendix), every branch of both tasks, against hand-worked values."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,7 +12,7 @@ from stgjax.types import DTT, FSPS, Limits
 
 LIM = Limits.create(v_max=25.0, v_min=5.0, v_rec=15.0, a_max_long=2.0, a_max_lat=1.0, s_safe=10.0)
 FAR = 100.0
-routine = jax.jit(behavior.routine1)
+routine = jax.jit(functools.partial(behavior.routine1, rule="paper"))
 
 
 def run(s_lead, s_rear, v_lead, v_rear, task):
@@ -45,20 +47,21 @@ def test_routine1_branches(name):
 
 
 def test_speed_window_per_task():
-    dtt = behavior.routine1(5.0, FAR, 12.0, 0.0, LIM, jnp.int32(DTT))
+    dtt = behavior.routine1(5.0, FAR, 12.0, 0.0, LIM, jnp.int32(DTT), rule="paper")
     assert [float(x) for x in behavior.speed_window(dtt, jnp.int32(DTT))] == [5.0, 12.0]
-    fsps = behavior.routine1(FAR, FAR, 0.0, 0.0, LIM, jnp.int32(FSPS))
+    fsps = behavior.routine1(FAR, FAR, 0.0, 0.0, LIM, jnp.int32(FSPS), rule="paper")
     # FSPS drives at most v_rec = 15
     assert [float(x) for x in behavior.speed_window(fsps, jnp.int32(FSPS))] == [5.0, 15.0]
 
 
 def test_lead_and_rear_detection():
+    # a lead overlaps the ego's width plus the 0.6 m lateral margin: |dd| < 1.8 + 0.6
     ego = jnp.array([100.0, 0.2])
     actors = jnp.array(
         [
             [120.0, 0.0],  # lead candidate, gap 20 - 4.5 = 15.5
-            [110.0, 1.0],  # nearer, within half a lane (1.0 < 1.6): the lead, gap 5.5
-            [105.0, 3.2],  # other lane: ignored
+            [110.0, 2.3],  # nearer, |dd| = 2.1 < 2.4: the lead, gap 5.5
+            [105.0, 2.9],  # |dd| = 2.7: the next lane, ignored
             [101.0, 0.0],  # empty slot: ignored
             [90.0, -0.5],  # rear, gap 10 - 4.5 = 5.5
             [70.0, 0.0],  # further behind
@@ -66,9 +69,9 @@ def test_lead_and_rear_detection():
     )
     speed = jnp.array([20.0, 15.0, 30.0, 0.0, 18.0, 10.0])
     valid = jnp.array([True, True, True, False, True, True])
-    lengths = jnp.full(6, 4.5)
+    sizes = jnp.tile(jnp.array([4.5, 1.8]), (6, 1))
     s_lead, v_lead, s_rear, v_rear = jax.jit(behavior.lead_and_rear)(
-        ego, jnp.float32(4.5), actors, speed, valid, lengths, jnp.float32(3.2)
+        ego, jnp.array([4.5, 1.8]), actors, speed, valid, sizes
     )
     np.testing.assert_allclose([s_lead, v_lead, s_rear, v_rear], [5.5, 15.0, 5.5, 18.0], rtol=1e-6)
 
@@ -76,11 +79,10 @@ def test_lead_and_rear_detection():
 def test_no_actor_gives_far_gap():
     out = behavior.lead_and_rear(
         jnp.zeros(2),
-        4.5,
+        jnp.array([4.5, 1.8]),
         jnp.zeros((3, 2)),
         jnp.zeros(3),
         jnp.zeros(3, bool),
-        jnp.full(3, 4.5),
-        3.2,
+        jnp.tile(jnp.array([4.5, 1.8]), (3, 1)),
     )
     assert float(out[0]) == behavior.NO_ACTOR_GAP and float(out[2]) == behavior.NO_ACTOR_GAP

@@ -113,10 +113,11 @@ def test_scores_by_hand():
         actor_speed=np.stack([np.full(11, 5.0), np.full(11, 10.0)], 1),
         sumo_collision=np.zeros(10, bool), replans=np.array([0, 5]), cold=np.array([True, True]),
         feasible=np.array([True, True]), replan_ms=np.array([1.0, 1.0]),
-        conflict=np.array([False, True]), dt=0.1, ended="duration",
+        conflict=np.array([False, True]), failsafe=np.array([False, True]),
+        ego_speed=np.full(11, 10.0), events=(), dt=0.1, ended="duration",
     )  # fmt: skip
     scenario = stgjax.make_scenario([0.0, 0.0, 10.0, 0.0])  # lanes at -3.2, 0, 3.2
-    m = cosim.score(r, scenario)
+    m = cosim.score(r, scenario, rule="paper")
     assert m["progress"] == pytest.approx(10.0)
     assert not m["collision"] and m["lane_changes"] == 0 and m["lane_offset"] == 0.0
     # the gap closes by 5 m/s from 10.55 m: TTC = 2.11 - t, 1.11 s at k = 10
@@ -126,7 +127,12 @@ def test_scores_by_hand():
     # inside the 10 m safety gap for 10.55 - 5 t < 10, t > 0.11 s: k = 2..10
     assert m["time_in_safety_gap"] == pytest.approx(0.9)
     assert m["discomfort"] == pytest.approx(0.0, abs=1e-6)
-    assert m["fallbacks"] == 1 and m["conflicts"] == 1
+    assert m["fallbacks"] == 1 and m["conflicts"] == 1 and m["failsafes"] == 1
+    assert m["emergency_steps"] == 0
+    # the RSS distance of a follower at 10 m/s behind a lead at 5 m/s (rho 0.5 s,
+    # a_acc 3, both brakes 8 m/s^2, s_stop 2.5 m): 2.5 + 5 + 0.375 + 11.5^2 / 16
+    # - 5^2 / 16 = 14.578 m, more than the 10.55 m gap: inside at all 11 steps
+    assert cosim.score(r, scenario)["time_in_safety_gap"] == pytest.approx(1.1)
 
 
 @pytest.mark.slow
@@ -135,3 +141,32 @@ def test_sumo_driving_its_own_ego_replays_the_recording(batch):
     one = stgjax.index(batch, 2)
     r = cosim.run(one, "SL2015", CFG, cosim.CosimConfig(duration=5.0))
     np.testing.assert_allclose(r.positions, np.asarray(one.sl2015), atol=1e-3)
+
+
+def _lead_of_ego(scenario):
+    """Bumper gap to the nearest actor ahead in the ego's lane at k = 0, or None."""
+    a = np.asarray(scenario.actors[0])
+    valid = np.asarray(scenario.actor_valid[0])
+    ego = np.asarray(scenario.ego)
+    ahead = valid & (a[:, 0] > ego[0]) & (np.abs(a[:, 1] - ego[1]) < 1.0)
+    return float(np.min(np.where(ahead, a[:, 0] - ego[0], np.inf))) if ahead.any() else None
+
+
+@pytest.mark.slow
+def test_a_scripted_event_makes_a_real_sumo_lead_brake(batch):
+    # the scenario whose ego has the nearest lead; SUMO drives its own ego
+    found = [(g, i) for i in range(25) if (g := _lead_of_ego(stgjax.index(batch, i)))]
+    gap, i = min(found)
+    scenario = stgjax.index(batch, i)
+    event = cosim.Event(time=0.5, kind="brake", decel=8.0)
+    r = cosim.run(scenario, "SL2015", CFG, cosim.CosimConfig(duration=2.0), events=(event,))
+    (rec,) = r.events
+    assert rec["actor"] is not None and rec["step"] == 5
+    m = r.actor_ids.index(rec["actor"])
+    v0 = rec["v_actor"]
+    # braking at 8 m/s^2 from step 5: 0.8 m/s per step, down to 0 and held
+    want = np.maximum(v0 - 0.8 * np.arange(1, 11), 0.0)
+    np.testing.assert_allclose(r.actor_speed[6:16, m], want, atol=0.05)
+    # avoidability by hand: braking at 8 m/s^2 from then stops the ego behind the lead
+    need = rec["v_ego"] ** 2 / 16 - v0**2 / 16
+    assert rec["avoidable"] == (rec["gap"] > need)

@@ -117,7 +117,9 @@ def test_graph_layout_is_fixed_by_the_budget():
 def test_dense_and_segment_kernels_agree():
     sc = traffic_scenario(3)
     state = sc.ego
-    c = behavior.constraints_at(state[:2], sc.actors[0], sc.actor_speed[0], sc.actor_valid[0], sc)
+    c = behavior.constraints_at(
+        state[:2], sc.actors[0], sc.actor_speed[0], sc.actor_valid[0], sc, ego_speed=state[2]
+    )
     v_s, v_d = graph.virtual_nodes(state, c, sc, SMALL)
     g = graph.build_graph(state, sc.actors[1], sc.actor_valid[1], v_s, v_d, 0.1)
     dense = STGNet(SMALL.model)
@@ -145,7 +147,9 @@ def test_elu_differentiated_from_its_output_equals_elu():
 
 def test_plain_init_creates_only_the_weights():
     sc = traffic_scenario(3)
-    c = behavior.constraints_at(sc.ego[:2], sc.actors[0], sc.actor_speed[0], sc.actor_valid[0], sc)
+    c = behavior.constraints_at(
+        sc.ego[:2], sc.actors[0], sc.actor_speed[0], sc.actor_valid[0], sc, ego_speed=sc.ego[2]
+    )
     v_s, v_d = graph.virtual_nodes(sc.ego, c, sc, SMALL)
     g = graph.build_graph(sc.ego, sc.actors[1], sc.actor_valid[1], v_s, v_d, 0.1)
     assert set(STGNet(SMALL.model).init(jax.random.key(1), g, v_s, v_d)) == {"params"}

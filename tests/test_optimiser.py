@@ -153,20 +153,22 @@ LIM = Limits.create(v_max=25.0, v_min=0.0, a_max_long=2.0, s_safe=10.0)
     ],
 )
 def test_gap_speed_by_hand(s_lead, v_lead, want):
-    c = behavior.routine1(s_lead, 1e6, v_lead, 0.0, LIM, jnp.int32(DTT))
+    c = behavior.routine1(s_lead, 1e6, v_lead, 0.0, LIM, jnp.int32(DTT), rule="paper")
     np.testing.assert_allclose(float(c.v_gap), want, rtol=1e-6)
-    g = jax.grad(lambda s: behavior.routine1(s, 1e6, v_lead, 0.0, LIM, jnp.int32(DTT)).v_gap)
+    g = jax.grad(
+        lambda s: behavior.routine1(s, 1e6, v_lead, 0.0, LIM, jnp.int32(DTT), rule="paper").v_gap
+    )
     assert np.isfinite(float(g(jnp.float32(s_lead))))
 
 
-def test_closing_in_on_a_lead_is_infeasible_for_any_trajectory():
+def test_closing_in_on_a_lead_is_infeasible_for_any_trajectory_paper_rule():
     # a lead 40 m ahead (bumper gap 35.5 m, 25.5 m beyond s_safe) at 10 m/s; the
     # same test scores every planner. Matching its speed from 20 m/s at a
     # constant deceleration a closes in by 10^2 / (2 a): 35.7 m at 1.4 m/s^2
     # (into the safety gap: infeasible), 17.9 m at 2.8 m/s^2 (outside: feasible)
     actors, speed = constant_speed_actors([40.0], [0.0], [10.0])
     sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], actors, speed)
-    cfg = stgjax.PlannerConfig()
+    cfg = stgjax.PlannerConfig(safety="paper")
     fast = jnp.asarray(np.stack([20 * T, 0 * T], 1), jnp.float32)
     assert not bool(metrics.is_feasible(fast, sc, cfg))
     for a, ok in ((1.4, False), (2.8, True)):
@@ -217,7 +219,7 @@ def test_gap_speed_yields_to_a_faster_rear_and_the_window_is_continuous():
     # inside the gap at 15 m/s: Routine 1's speed floor 15 wins over the gap cap
     # (as its lines 19-20 for a lead and a rear both inside), and the window does
     # not jump as the speed crosses v_gap
-    c = behavior.routine1(10.5, 5.0, 12.0, 15.0, LIM, jnp.int32(DTT))
+    c = behavior.routine1(10.5, 5.0, 12.0, 15.0, LIM, jnp.int32(DTT), rule="paper")
     np.testing.assert_allclose(float(c.v_gap), 12 + np.sqrt(2.0), rtol=1e-6)
     windows = [
         [float(x) for x in stgjax.graph.longitudinal_window(v, c, jnp.int32(DTT), 0.1)]

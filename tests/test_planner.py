@@ -231,7 +231,9 @@ def test_neutral_start_takes_the_middle_of_every_window():
     out = planner.rollout(params, sc, SMALL)
     np.testing.assert_allclose(np.asarray(out.positions[:, 1]), 0.0, atol=1e-6)
     state = jnp.concatenate([sc.ego, sc.ego_accel])
-    c = behavior.constraints_at(sc.ego[:2], sc.actors[0], sc.actor_speed[0], sc.actor_valid[0], sc)
+    c = behavior.constraints_at(
+        sc.ego[:2], sc.actors[0], sc.actor_speed[0], sc.actor_valid[0], sc, ego_speed=sc.ego[2]
+    )
     v_s, v_d = graph.virtual_nodes(state, c, sc, SMALL)
     np.testing.assert_allclose(
         np.asarray(out.positions[1]), [float(v_s.mean()), float(v_d.mean())], atol=1e-5

@@ -1,0 +1,96 @@
+"""Actor predictors: where the actors seen now will be over the horizon.
+
+Every predictor has one signature, ``(sd, speed, accel, horizon, dt) ->
+(horizon + 1, n, 2)`` predicted centres (s, d) [m], row 0 = now, from the
+actors' centres ``sd`` (n, 2) [m], their speeds along the path ``speed`` (n,)
+[m/s] and accelerations along it ``accel`` (n,) [m/s^2]. They are pure jnp
+functions of arrays (jit-able, vmap-able); ``horizon`` and ``dt`` are static.
+
+- ``constant_velocity``: the usual baseline; ignores ``accel``.
+- ``constant_acceleration``: the measured acceleration held, never driving
+  backwards (a braking actor stops and stays).
+- ``braking``: the worst case for a follower, every actor brakes at
+  ``a_brake`` from now to a stop (the future behind the RSS safe distance of
+  ``stgjax.safety``: a plan outside that distance can still stop behind it).
+
+``futures`` stacks several into (F, horizon + 1, n, 2), a small set of futures
+to check a plan against in one ``vmap``.
+
+Not for: lateral motion (every predictor keeps the actor's d).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+
+Predictor = Callable[[jax.Array, jax.Array, jax.Array, int, float], jax.Array]
+
+
+def _times(horizon: int, dt: float) -> jax.Array:
+    return jnp.arange(horizon + 1, dtype=jnp.float32)[:, None] * dt  # (N+1, 1) [s]
+
+
+def _along(sd: jax.Array, s: jax.Array) -> jax.Array:
+    sd = jnp.asarray(sd, jnp.float32)
+    return jnp.stack([s, jnp.broadcast_to(sd[None, :, 1], s.shape)], -1)
+
+
+def _stop_at_zero(sd: jax.Array, speed: jax.Array, accel: jax.Array, t: jax.Array) -> jax.Array:
+    """s(t) = s0 + v t + a t^2 / 2 until the speed reaches 0, then held."""
+    speed = jnp.maximum(jnp.asarray(speed, jnp.float32), 0.0)
+    accel = jnp.asarray(accel, jnp.float32)
+    braking = accel < 0
+    t_stop = jnp.where(braking, speed / jnp.where(braking, -accel, 1.0), jnp.inf)
+    tc = jnp.minimum(t, t_stop[None])
+    return jnp.asarray(sd, jnp.float32)[None, :, 0] + speed[None] * tc + 0.5 * accel[None] * tc**2
+
+
+def constant_velocity(
+    sd: jax.Array, speed: jax.Array, accel: jax.Array, horizon: int, dt: float
+) -> jax.Array:
+    """Every actor keeps its speed along the path and its lateral offset."""
+    del accel
+    s = jnp.asarray(sd, jnp.float32)[None, :, 0] + jnp.asarray(speed, jnp.float32)[None] * _times(
+        horizon, dt
+    )
+    return _along(sd, s)
+
+
+def constant_acceleration(
+    sd: jax.Array, speed: jax.Array, accel: jax.Array, horizon: int, dt: float
+) -> jax.Array:
+    """Every actor holds its measured acceleration; a braking actor stops and stays."""
+    return _along(sd, _stop_at_zero(sd, speed, accel, _times(horizon, dt)))
+
+
+def braking(a_brake: float = 8.0) -> Predictor:
+    """The worst case: every actor brakes at ``a_brake`` [m/s^2] from now to a stop."""
+
+    def predict(sd, speed, accel, horizon, dt):
+        del accel
+        decel = jnp.full(jnp.shape(speed), -a_brake, jnp.float32)
+        return _along(sd, _stop_at_zero(sd, speed, decel, _times(horizon, dt)))
+
+    predict.__name__ = f"braking_{a_brake:g}"
+    return predict
+
+
+def futures(
+    predictors: Sequence[Predictor],
+    sd: jax.Array,
+    speed: jax.Array,
+    accel: jax.Array,
+    horizon: int,
+    dt: float,
+) -> jax.Array:
+    """(F, horizon + 1, n, 2): each predictor's future, stacked."""
+    return jnp.stack([p(sd, speed, accel, horizon, dt) for p in predictors])
+
+
+def speeds(predicted: jax.Array, dt: float) -> jax.Array:
+    """(N+1, n) speeds along s [m/s] of predicted centres (N+1, n, 2), by
+    central differences (one-sided at the ends)."""
+    return jnp.gradient(predicted[..., 0], dt, axis=0)

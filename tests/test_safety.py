@@ -1,0 +1,185 @@
+"""The safe distance, the lead definition, the predictors and the fail-safe,
+against hand-computed values and as properties."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import SMALL, T, constant_speed_actors
+
+import stgjax
+from stgjax import behavior, control, metrics, predict, safety
+from stgjax.types import DTT, Limits
+
+LIM = Limits.create()  # rho 0.5 s, a_acc 3, a_brake = a_brake_lead = 8 m/s^2, s_stop 2.5 m
+
+
+@pytest.mark.parametrize(
+    "v, v_lead, want",
+    [
+        # 2.5 + 20 * 0.5 + 3 * 0.5^2 / 2 + 21.5^2 / 16 - 20^2 / 16
+        (20.0, 20.0, 2.5 + 10.0 + 0.375 + 28.890625 - 25.0),
+        # a standing lead: 2.5 + 10 + 0.375 + 21.5^2 / 16
+        (20.0, 0.0, 2.5 + 10.0 + 0.375 + 28.890625),
+        # a much faster lead: the formula is negative, the standstill gap remains
+        (0.0, 20.0, 2.5),
+        # 2.5 + 5 + 0.375 + 11.5^2 / 16 - 5^2 / 16
+        (10.0, 5.0, 2.5 + 5.0 + 0.375 + 8.265625 - 1.5625),
+    ],
+)
+def test_rss_safe_distance_by_hand(v, v_lead, want):
+    got = jax.jit(safety.safe_distance)(v, v_lead, LIM)
+    np.testing.assert_allclose(float(got), want, rtol=1e-6)
+    assert float(safety.safe_distance(v, v_lead, LIM, "paper")) == 10.0  # the paper's s_safe
+
+
+def test_safe_speed_inverts_the_safe_distance():
+    rng = np.random.default_rng(0)
+    v = rng.uniform(0.0, 35.0, 500).astype(np.float32)
+    v_lead = rng.uniform(0.0, 35.0, 500).astype(np.float32)
+    d = safety.safe_distance(v, v_lead, LIM)
+    back = safety.rss_speed(d, v_lead, LIM)
+    above = np.asarray(d) > 2.5 + 1e-3  # where the distance is not at its floor
+    np.testing.assert_allclose(np.asarray(back)[above], v[above], atol=2e-3)
+    # 1 cm less gap: just inside; 1 cm more: outside
+    assert np.all(np.asarray(safety.inside(d - 0.01, v, v_lead, LIM))[above])
+    assert not np.any(np.asarray(safety.inside(d + 0.01, v, v_lead, LIM)))
+    assert float(safety.rss_speed(2.0, 10.0, LIM)) == 0.0  # below s_stop nothing is safe
+    # the planner's cap is below it, and by hand: behind a lead at 10 m/s the hold
+    # distance is 2.5 + 5 + 0.375 + 11.5^2 / 16 - 100 / 16 = 9.890625 m; 20 m
+    # ahead the approach speed is 10 + sqrt(2 * 3 * 10.109375) = 17.788 m/s
+    cap = safety.safe_speed(d, v_lead, LIM)
+    assert np.all(np.asarray(cap) <= np.asarray(back) + 1e-5)
+    np.testing.assert_allclose(
+        float(safety.safe_speed(20.0, 10.0, LIM)),
+        min(float(safety.rss_speed(20.0, 10.0, LIM)), 10 + np.sqrt(6 * 10.109375)),
+        rtol=1e-6,
+    )
+
+
+def test_routine1_rss_doubles_braking_inside_the_safe_distance():
+    rss = functools.partial(behavior.routine1, limits=LIM, task=jnp.int32(DTT))
+    # lead 16 m ahead at 20 m/s, the ego at 20 m/s: 16 < 16.77 m, inside (line 7)
+    c = rss(16.0, 1e6, 20.0, 0.0, v_ego=20.0)
+    assert float(c.s_ddot_dec_max) == 6.0 and float(c.s_dot_max) == 20.0
+    # 17.5 m: outside, comfort limits (lines 1-6); v_gap is the safe speed of the gap
+    c = rss(17.5, 1e6, 20.0, 0.0, v_ego=20.0)
+    assert float(c.s_ddot_dec_max) == 3.0
+    np.testing.assert_allclose(float(c.v_gap), float(safety.safe_speed(17.5, 20.0, LIM)))
+    assert float(c.v_gap) > 20.0
+    # a fast rear inside its own safe distance does not raise the floor past the
+    # lead's safe speed (the lead outranks the rear)
+    c = rss(8.0, 3.0, 10.0, 25.0, v_ego=15.0)
+    assert float(c.s_dot_min) <= float(c.v_gap) + 1e-6
+
+
+def test_one_lead_definition_planner_and_score_agree():
+    # a 10 x 2.5 m truck in the next lane whose body overlaps the ego's width
+    # widened by the 0.6 m margin: |dd| = 2.6 < (1.8 + 2.5) / 2 + 0.6 = 2.75
+    sizes = jnp.array([[10.0, 2.5]] + [[4.5, 1.8]] * 2)
+    actors = jnp.array([[20.0, 2.6], [40.0, 3.2], [-30.0, 9.0]])
+    valid = jnp.array([True, True, True])
+    s_lead, v_lead, _, _ = behavior.lead_and_rear(
+        jnp.array([0.0, 0.0]), jnp.array([4.5, 1.8]), actors, jnp.full(3, 15.0), valid, sizes
+    )
+    # bumper gap 20 - (4.5 + 10) / 2 = 12.75 m; the car at d = 3.2 (|dd| 3.2 > 2.4) is no lead
+    np.testing.assert_allclose(float(s_lead), 12.75)
+    lead, gap = safety.leads(jnp.array([0.0, 0.0]), jnp.array([4.5, 1.8]), actors, sizes, valid)
+    assert np.asarray(lead).tolist() == [True, False, False]
+    np.testing.assert_allclose(float(gap[0]), 12.75)
+
+
+def test_predictors_by_hand():
+    sd = jnp.array([[100.0, 1.0], [50.0, -3.2]])
+    speed = jnp.array([10.0, 20.0])
+    accel = jnp.array([-5.0, 1.0])
+    cv = predict.constant_velocity(sd, speed, accel, 50, 0.1)
+    np.testing.assert_allclose(cv[-1, :, 0], [150.0, 150.0], rtol=1e-6)
+    ca = predict.constant_acceleration(sd, speed, accel, 50, 0.1)
+    # 10 m/s braking at 5 stops after 2 s and 10 m; 20 m/s at +1 for 5 s: 112.5 m
+    np.testing.assert_allclose(ca[-1, :, 0], [110.0, 162.5], rtol=1e-6)
+    np.testing.assert_allclose(ca[30, 0, 0], 110.0, rtol=1e-6)
+    br = predict.braking(8.0)(sd, speed, accel, 50, 0.1)
+    # 10^2 / 16 = 6.25 m and 20^2 / 16 = 25 m to a stop
+    np.testing.assert_allclose(br[-1, :, 0], [106.25, 75.0], rtol=1e-6)
+    np.testing.assert_array_equal(br[..., 1], np.broadcast_to(sd[:, 1], (51, 2)))
+    assert predict.futures([predict.constant_velocity, predict.constant_acceleration], sd, speed, accel, 50, 0.1).shape == (2, 51, 2, 2)  # fmt: skip
+
+
+def test_every_feasible_trajectory_ends_outside_the_safe_distance():
+    # a lead at constant speed; trajectories that close in at constant deceleration
+    # from 20 m/s: whatever the feasibility test accepts ends outside the RSS distance
+    cfg = stgjax.PlannerConfig()
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        s0, v_lead = rng.uniform(25.0, 90.0), rng.uniform(5.0, 18.0)
+        actors, speed = constant_speed_actors([s0], [0.0], [v_lead])
+        sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], actors, speed, lane_centers=(0.0,))
+        a = rng.uniform(0.0, 3.0)
+        v = np.maximum(20 - a * T, v_lead * rng.uniform(0.8, 1.2))
+        s = np.concatenate([[0.0], np.cumsum(v[1:] * 0.1)])
+        pos = jnp.asarray(np.stack([s, 0 * T], 1), jnp.float32)
+        gap0 = s0 - 4.5
+        if gap0 < float(safety.safe_distance(20.0, v_lead, LIM)):
+            continue  # starts inside: only braking is allowed, tested elsewhere
+        if bool(metrics.is_feasible(pos, sc, cfg)):
+            gap_n = s0 + v_lead * 5.0 - float(pos[-1, 0]) - 4.5
+            v_n = float(pos[-1, 0] - pos[-2, 0]) / 0.1
+            assert gap_n >= float(safety.safe_distance(v_n, v_lead, LIM)) - 0.05
+
+
+def test_stg_plans_end_outside_the_safe_distance_of_a_constant_velocity_lead():
+    rng = np.random.default_rng(2)
+    scenes = []
+    for _ in range(4):
+        v_lead = rng.uniform(8.0, 16.0)
+        # far enough that comfort braking keeps the ego outside: the approach speed
+        hold = float(safety.safe_distance(v_lead, v_lead, LIM))
+        s0 = hold + (20.0 - v_lead) ** 2 / 6.0 + 4.5 + rng.uniform(1.0, 30.0)
+        actors, speed = constant_speed_actors([s0], [0.0], [v_lead])
+        # one lane: the ego cannot leave the lead's lane
+        one_lane = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], actors, speed, lane_centers=(0.0,))
+        scenes.append(one_lane)
+    batch = stgjax.stack(scenes)
+    plans = stgjax.plan_batch(batch, SMALL, jax.random.key(0))
+    for i, sc in enumerate(scenes):
+        pos = np.asarray(plans.positions[i])
+        assert bool(plans.feasible[i])
+        lead = np.asarray(sc.actors[-1, 0, 0])
+        v_lead = float(sc.actor_speed[0, 0])
+        gap_n = lead - pos[-1, 0] - 4.5
+        v_n = (pos[-1, 0] - pos[-2, 0]) / 0.1
+        assert gap_n >= float(safety.safe_distance(v_n, v_lead, LIM)) - 0.05, i
+
+
+def test_the_fail_safe_brakes_in_lane_when_no_plan_is_feasible():
+    # a stopped car 5 m (bumper gap) ahead in every lane, the ego at 20 m/s:
+    # nothing avoids it, the planner's plan is infeasible
+    actors, speed = constant_speed_actors([9.5, 9.5, 9.5], [-3.2, 0.0, 3.2], [0.0, 0.0, 0.0])
+    sc = stgjax.make_scenario([0.0, 0.3, 20.0, 0.0], actors, speed)
+    p = stgjax.plan(sc, SMALL)
+    assert not bool(p.feasible)
+    pos, failsafe = control.safeguard(p.positions, p.feasible, sc, SMALL)
+    assert bool(failsafe)
+    # stopping in 5 - 2.5 m needs 80 m/s^2: the emergency 8 m/s^2, s = 20 t - 4 t^2
+    # until it stands at t = 2.5 s, 25 m on
+    tc = np.minimum(T, 2.5)
+    np.testing.assert_allclose(np.asarray(pos[:, 0]), 20 * tc - 4 * tc**2, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(pos[:, 1]), 0.3, atol=1e-6)  # in lane
+    assert bool(control.critical(sc))
+
+
+def test_the_fail_safe_passes_a_feasible_plan_through():
+    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0])
+    p = stgjax.plan(sc, SMALL)
+    pos, failsafe = control.safeguard(p.positions, p.feasible, sc, SMALL)
+    assert bool(p.feasible) and not bool(failsafe)
+    np.testing.assert_array_equal(np.asarray(pos), np.asarray(p.positions))
+    # a NaN plan is never executed
+    nan = jnp.full_like(p.positions, jnp.nan)
+    pos, failsafe = control.safeguard(nan, jnp.bool_(True), sc, SMALL)
+    assert bool(failsafe) and np.all(np.isfinite(np.asarray(pos)))
+    # without a lead the fail-safe brakes at the comfort 3 m/s^2
+    np.testing.assert_allclose(float(control.fail_safe_decel(sc)), 3.0)
