@@ -1,5 +1,6 @@
 """Receding-horizon driving along a recording: plan, execute the first steps,
-replan warm from the previous weights (``drive``).
+replan warm from the previous weights (``drive``); a plan that is not feasible
+is never executed (``control.safeguard`` brakes in lane instead).
 
 The actors replay their recording; they do not react to the ego.
 """
@@ -12,7 +13,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from stgjax import planner
+from stgjax import control, metrics, planner
 from stgjax.config import PlannerConfig
 from stgjax.types import Scenario
 
@@ -27,6 +28,8 @@ class Drive:
       feasible: (R,) bool, each replan's plan was feasible.
       cold: (R,) bool, the plan came from scratch (the first one, and every
         warm replan that was not feasible).
+      failsafe: (R,) bool, no feasible plan (or the ego critically close to
+        its lead): the fail-safe's braking was executed instead.
       replan_ms: (R,) wall time of each (re)plan [ms].
     """
 
@@ -35,6 +38,7 @@ class Drive:
     attention: jax.Array
     feasible: jax.Array
     cold: jax.Array
+    failsafe: jax.Array
     replan_ms: jax.Array
 
 
@@ -67,8 +71,10 @@ def drive(
     previous weights (``replan`` with ``replan_iters`` steps) on the next
     window, and executes the first ``execute`` steps of each plan. A warm
     replan that is not feasible is replaced by a plan from scratch (``plan``
-    with all of ``cfg``'s iterations and restarts, a fresh key). The actors
-    replay their recording (they do not react to the ego).
+    with all of ``cfg``'s iterations and restarts, a fresh key); a plan from
+    scratch that is still infeasible is replaced by the fail-safe
+    (``control.safeguard``). The actors replay their recording (they do not
+    react to the ego).
 
     Args:
       task: a ``Scenario`` covering T > horizon steps (``scenarios.merge()``).
@@ -86,7 +92,7 @@ def drive(
     key = planner.default_key(key)
     state, accel = task.ego, task.ego_accel
     positions, velocities = [task.ego[None, :2]], [task.ego[None, 2:]]
-    attention, feasible, cold, times = [], [], [], []
+    attention, feasible, cold, failsafes, times = [], [], [], [], []
     params = opt_state = None
     k = 0
     while k + n <= total:
@@ -100,12 +106,15 @@ def drive(
         jax.block_until_ready(p.positions)
         times.append(1e3 * (time.perf_counter() - t0))
         params, opt_state = p.params, p.opt_state
-        positions.append(p.positions[1 : execute + 1])
-        velocities.append(p.velocities[1 : execute + 1])
+        pos, failsafe = control.safeguard(p.positions, p.feasible, scene, cfg)
+        vel, acc, _ = metrics.kinematics(pos, scene, cfg.dt)
+        positions.append(pos[1 : execute + 1])
+        velocities.append(vel[1 : execute + 1])
         attention.append(p.attention[:execute])
         feasible.append(p.feasible)
-        state = jnp.concatenate([p.positions[execute], p.velocities[execute]])
-        accel = p.accelerations[execute]
+        failsafes.append(failsafe)
+        state = jnp.concatenate([pos[execute], vel[execute]])
+        accel = acc[execute]
         k += execute
     return Drive(
         positions=jnp.concatenate(positions),
@@ -113,5 +122,6 @@ def drive(
         attention=jnp.concatenate(attention),
         feasible=jnp.stack(feasible),
         cold=jnp.asarray(cold),
+        failsafe=jnp.stack(failsafes),
         replan_ms=jnp.asarray(times),
     )

@@ -79,11 +79,12 @@ class Event:
 
     Attributes:
       time: when it starts, after the scenario's start [s].
-      kind: ``"brake"``: the ego's lead at that time (``safety.leads``) brakes
-        at ``decel`` down to ``speed`` and holds it (SUMO's own checks off for
-        it, so it brakes exactly so); ``"cut_in"``: the nearest actor ahead in
-        a lane next to the ego whose gap to the ego is within ``gap`` moves
-        into the ego's lane (SUMO's sublane change, its safety checks off).
+      kind: ``"brake"``: the ego's lead (``safety.leads``) brakes at ``decel``
+        down to ``speed`` and holds it (SUMO's own checks off for it, so it
+        brakes exactly so); ``"cut_in"``: the nearest actor ahead in a lane
+        next to the ego whose gap to the ego is within ``gap`` moves into the
+        ego's lane (SUMO's sublane change, its safety checks off). Both are
+        armed from ``time`` on and act at the first step an actor fits.
       decel: [m/s^2]; speed: the braking's final speed [m/s].
       gap: (min, max) bumper-to-bumper gap of a cut-in [m].
     """
@@ -292,25 +293,25 @@ class _Events:
         v = libsumo.vehicle
         lead, gap = self._path_actors(obs) if obs.ids else (np.zeros(0, bool), np.zeros(0))
         for e, rec in zip(self.events, self.records, strict=True):
-            started = k * self.dt >= e.time - 1e-9
-            if started and "started" not in rec:
-                rec["started"] = k
-                if e.kind == "brake" and lead.any():
-                    i = int(np.argmin(np.where(lead, gap, np.inf)))
+            if k * self.dt < e.time - 1e-9 or rec["actor"] is not None:
+                pass
+            elif e.kind == "brake" and lead.any():  # armed until the ego has a lead
+                i = int(np.argmin(np.where(lead, gap, np.inf)))
+                rec["actor"] = obs.ids[i]
+                self.braking[obs.ids[i]] = (e.decel, e.speed)
+                v.setSpeedMode(obs.ids[i], 0)
+                v.setLaneChangeMode(obs.ids[i], 0)
+                self._engage(rec, i, float(gap[i]), obs, k)
+            elif e.kind == "cut_in" and obs.ids:  # armed until a car fits the gap
+                dd = obs.sd[:, 1] - obs.ego_sd[1]
+                side = (~lead) & (np.abs(dd) < 1.5 * self.lane_width) & (gap >= e.gap[0])
+                side &= gap <= e.gap[1]
+                if side.any():
+                    i = int(np.argmin(np.where(side, gap, np.inf)))
                     rec["actor"] = obs.ids[i]
-                    self.braking[obs.ids[i]] = (e.decel, e.speed)
-                    v.setSpeedMode(obs.ids[i], 0)
+                    rec["started"] = k
                     v.setLaneChangeMode(obs.ids[i], 0)
-                    self._engage(rec, i, float(gap[i]), obs, k)
-                if e.kind == "cut_in" and obs.ids:
-                    dd = obs.sd[:, 1] - obs.ego_sd[1]
-                    side = (~lead) & (np.abs(dd) < 1.5 * self.lane_width) & (gap >= e.gap[0])
-                    side &= gap <= e.gap[1]
-                    if side.any():
-                        i = int(np.argmin(np.where(side, gap, np.inf)))
-                        rec["actor"] = obs.ids[i]
-                        v.setLaneChangeMode(obs.ids[i], 0)
-                        v.changeSublane(obs.ids[i], float(-dd[i]))
+                    v.changeSublane(obs.ids[i], float(-dd[i]))
             if e.kind == "cut_in" and rec["actor"] in obs.ids and "step" not in rec:
                 i = obs.ids.index(rec["actor"])
                 if lead[i]:

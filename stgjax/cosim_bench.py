@@ -34,7 +34,7 @@ COLUMNS = (  # (metric, header, digits); nuPlan's name in brackets where it mean
     ("collision", "collisions (rectangles) [no_ego_at_fault_collisions]", None),
     ("ttc_min", "min TTC [s]", 2),
     ("time_ttc_below_1_5_s", "time TTC < 1.5 s [s] [time_to_collision_within_bound]", 2),
-    ("time_in_safety_gap", "time in a lead's safety gap [s]", 2),
+    ("time_in_safety_gap", "time inside a lead's safe distance [s]", 2),
     ("progress", "progress [m] [ego_progress_along_expert_route]", 1),
     ("discomfort", "discomfort [m/s³]", 2),
     ("max_accel_long", "max accel long [m/s²] [ego_is_comfortable]", 2),
@@ -42,8 +42,22 @@ COLUMNS = (  # (metric, header, digits); nuPlan's name in brackets where it mean
     ("lane_offset", "lane offset [m]", 2),
     ("lane_changes", "lane changes", 1),
     ("fallbacks", "fallback plans", 1),
+    ("failsafes", "fail-safe replans", 1),
+    ("emergency_steps", "emergency steps", 1),
     ("conflicts", "prediction conflicts", 1),
 )
+STRESS = ("brake", "cut_in")
+STRESS_AT = 5.0  # s into the run: the events are armed from then on
+
+
+def stress_event(kind: str | None):
+    """The scripted event of a stress run: a lead braking at 8 m/s^2 to a stop,
+    or a car cutting in 5-8 m ahead of the ego; () for a plain run."""
+    from stgjax import cosim
+
+    if kind is None:
+        return ()
+    return (cosim.Event(time=STRESS_AT, kind=kind, decel=8.0, speed=0.0, gap=(5.0, 8.0)),)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,10 +71,12 @@ class Job:
     execute: int
     replan_iters: int
     cache: str | None
+    stress: str | None = None  # a ``STRESS`` event, or None
 
     @property
     def name(self) -> str:
-        return f"{self.density}-{self.index:03d}-{self.planner}"
+        tail = f"-{self.stress}" if self.stress else ""
+        return f"{self.density}-{self.index:03d}-{self.planner}{tail}"
 
 
 def _init_worker() -> None:
@@ -82,8 +98,9 @@ def _one(job: Job, out: str, keep_trajectory: bool) -> dict:
         )
         scenario = stgjax.index(batch, job.index)
         cc = cosim.CosimConfig(job.duration, job.execute, job.replan_iters)
-        r = cosim.run(scenario, job.planner, cc=cc)
+        r = cosim.run(scenario, job.planner, cc=cc, events=stress_event(job.stress))
         result = dict(dataclasses.asdict(job), **cosim.score(r, scenario), ended=r.ended)
+        result["events"] = list(r.events)
         result["replan_ms_median"] = float(np.median(r.replan_ms)) if r.replan_ms.size else None
         if keep_trajectory:
             result["trajectory"] = dict(
@@ -160,6 +177,35 @@ def markdown(summary: dict, header: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def stress_markdown(results: list[dict]) -> str:
+    """Per density, event and planner: the events that engaged, the collisions
+    (SUMO or rectangles), those in events that braking at the emergency
+    deceleration from the event avoids, median min TTC and emergency steps."""
+    lines = [
+        "| density | event | planner | engaged | avoidable | collisions | in avoidable "
+        "| min TTC [s] | emergency steps | fail-safe replans |",
+        "|" + "---|" * 10,
+    ]
+    keys = sorted({(r["density"], r["stress"]) for r in results if r.get("stress")})
+    for density, kind in keys:
+        for planner in PLANNERS:
+            rows = [r for r in results if r["density"] == density and r.get("stress") == kind
+                    and r["planner"] == planner and not r.get("error")]  # fmt: skip
+            engaged = [r for r in rows if r["events"] and r["events"][0].get("step") is not None]
+            hit = [r for r in engaged if r["collision"] or r["collision_sumo"]]
+            avoidable = [r for r in engaged if r["events"][0].get("avoidable")]
+            hit_avoidable = [r for r in hit if r["events"][0].get("avoidable")]
+            med = lambda m, rs=engaged: (  # noqa: E731
+                f"{np.median([r[m] for r in rs]):.2f}" if rs else "-"
+            )
+            lines.append(
+                f"| {density} | {kind} | {planner} | {len(engaged)}/{len(rows)} | "
+                f"{len(avoidable)} | {len(hit)} | {len(hit_avoidable)} | {med('ttc_min')} | "
+                f"{med('emergency_steps')} | {med('failsafes')} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def animate(result: dict, scenario, path: Path, every: int = 2) -> Path:
     """A GIF of one run: the ego and the actors as rectangles, in Cartesian."""
     import jax.numpy as jnp
@@ -224,10 +270,11 @@ def benchmark(args: argparse.Namespace) -> dict:
         picked[d] = long_enough(pool, args.duration)[: args.n]
         if len(picked[d]) < args.n:
             print(f"{d}: only {len(picked[d])} of {args.pool} scenarios have road for the run")
+    kinds = STRESS if args.stress else (None,)
     jobs = [
         Job(d, i, p, args.seed, args.pool, args.duration, args.execute, args.replan_iters,
-            args.cache)
-        for d in densities for i in picked[d] for p in PLANNERS
+            args.cache, kind)
+        for d in densities for i in picked[d] for kind in kinds for p in PLANNERS
     ]  # fmt: skip
     done: dict[str, dict] = {}
     for j in jobs:
@@ -258,7 +305,7 @@ def benchmark(args: argparse.Namespace) -> dict:
                 }
                 for fut in cf.as_completed(futures):
                     r = fut.result()
-                    done[r["density"] + f"-{r['index']:03d}-" + r["planner"]] = r
+                    done[futures[fut].name] = r
                     status = (
                         r["error"] or f"progress {r['progress']:.0f} m, collision {r['collision']}"
                     )
@@ -280,9 +327,16 @@ def benchmark(args: argparse.Namespace) -> dict:
         f"{args.duration:g} s, replanning every {args.execute} steps "
         f"({args.replan_iters} warm STG steps); {args.workers} worker processes; wall "
         f"{wall:.0f} s. Medians per run; collisions are counted over the runs. Actors "
-        "are predicted at constant velocity along the path."
+        "are predicted with their measured acceleration along the path; \"inside a lead's "
+        "safe distance\" is stgjax.safety's RSS distance."
     )
-    atomic.write_text(out / "closed_loop.md", markdown(summary, header))
+    if args.stress:
+        header += (
+            f" Stress runs: from {STRESS_AT:g} s on, the ego's lead brakes at 8 m/s² to a stop "
+            "(brake), or a car in the next lane cuts in 5-8 m ahead (cut_in)."
+        )
+    text = markdown(summary, header) + ("\n" + stress_markdown(results) if args.stress else "")
+    atomic.write_text(out / "closed_loop.md", text)
     slim = [{k: v for k, v in r.items() if k != "trajectory"} for r in results]
     report = {"config": vars(args), "wall_s": wall, "summary": summary, "runs": slim}
     atomic.write_text(out / "closed_loop.json", json.dumps(report, indent=1))
@@ -304,7 +358,7 @@ def benchmark(args: argparse.Namespace) -> dict:
                 metrics=(
                     ("progress", "Progress [m]"),
                     ("discomfort", "Discomfort [m/s³]"),
-                    ("time_in_safety_gap", "Time in a lead's safety gap [s]"),
+                    ("time_in_safety_gap", "Time inside a lead's safe distance [s]"),
                 ),
             ),
             out / "closed_loop_boxplots.png",
@@ -316,7 +370,7 @@ def benchmark(args: argparse.Namespace) -> dict:
                     d, args.pool, seed=args.seed, cache_path=args.cache
                 )
                 animate(r, stgjax.index(batch, r["index"]), out / f"closed_loop_{d}.gif")
-    print(markdown(summary, header))
+    print(text)
     print(
         f"wrote {out / 'closed_loop.md'}, {out / 'closed_loop.json'} and the figures; {wall:.0f} s"
     )
@@ -346,6 +400,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         "--cache", default=None, help="scenario cache (None: $STGJAX_CACHE or ~/.cache/stgjax)"
     )
     ap.add_argument("--no-figures", action="store_true", help="skip the box plots and GIFs")
+    ap.add_argument(
+        "--stress",
+        action="store_true",
+        help="stress runs instead: a lead braking at 8 m/s² to a stop, a cut-in at 5-8 m",
+    )
     args = ap.parse_args(argv)
     for d in args.densities.split(","):
         if d.strip() and d.strip() not in DENSITIES:
@@ -353,8 +412,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     for flag in ("n", "pool", "execute", "replan_iters", "workers"):
         if getattr(args, flag) <= 0:
             ap.error(f"--{flag.replace('_', '-')} must be positive")
-    if not args.duration > 0:
-        ap.error("--duration must be positive")
+    if not (np.isfinite(args.duration) and args.duration > 0):
+        ap.error("--duration must be a positive, finite number of seconds")
     if args.execute > 50:
         ap.error("--execute must be at most the horizon (50 steps)")
     try:
