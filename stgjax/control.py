@@ -50,11 +50,12 @@ def critical(scene: Scenario) -> jax.Array:
 
 def fail_safe_decel(scene: Scenario) -> jax.Array:
     """() the fail-safe's deceleration [m/s^2]: what stopping behind the lead's
-    worst case (it brakes at ``a_brake_lead`` to a stop) needs, clipped to
-    [a_max_long, a_brake]."""
+    worst case (it brakes at ``a_brake_lead`` to a stop) needs, with the safe
+    distance of a standing ego left, clipped to [a_max_long, a_brake]."""
     lim = scene.limits
     s_lead, v_lead = _lead(scene)
-    room = s_lead - lim.s_stop + v_lead**2 / (2.0 * lim.a_brake_lead)
+    hold = safety.safe_distance(jnp.float32(0.0), jnp.float32(0.0), lim)
+    room = s_lead - hold + v_lead**2 / (2.0 * lim.a_brake_lead)
     need = scene.ego[2] ** 2 / (2.0 * jnp.maximum(room, 0.1))
     return jnp.clip(need, lim.a_max_long, lim.a_brake)
 

@@ -64,8 +64,8 @@ class Limits:
       a_brake_lead: a lead's maximum braking [m/s^2], 8 m/s^2 (SUMO's
         default emergencyDecel of a passenger car is 9; 8 is the stress
         events' braking).
-      s_stop: the standstill gap of the safe distance [m], SUMO's default
-        minGap 2.5 m.
+      s_stop: the standstill gap of the safe distance [m]: SUMO reports a
+        collision below a vehicle's minGap (2.5 m by default), plus 0.5 m.
     """
 
     v_max: jax.Array
@@ -91,7 +91,7 @@ class Limits:
         t_response: float = 0.5,
         a_brake: float = 8.0,
         a_brake_lead: float = 8.0,
-        s_stop: float = 2.5,
+        s_stop: float = 3.0,
     ) -> Limits:
         """Validated limits; ``v_rec`` defaults to ``v_max``."""
         v_rec = v_max if v_rec is None else v_rec

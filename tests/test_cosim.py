@@ -130,8 +130,8 @@ def test_scores_by_hand():
     assert m["fallbacks"] == 1 and m["conflicts"] == 1 and m["failsafes"] == 1
     assert m["emergency_steps"] == 0
     # the RSS distance of a follower at 10 m/s behind a lead at 5 m/s (rho 0.5 s,
-    # a_acc 3, both brakes 8 m/s^2, s_stop 2.5 m): 2.5 + 5 + 0.375 + 11.5^2 / 16
-    # - 5^2 / 16 = 14.578 m, more than the 10.55 m gap: inside at all 11 steps
+    # a_acc 3, both brakes 8 m/s^2, s_stop 3 m): 3 + 5 + 0.375 + 11.5^2 / 16
+    # - 5^2 / 16 = 15.078 m, more than the 10.55 m gap: inside at all 11 steps
     assert cosim.score(r, scenario)["time_in_safety_gap"] == pytest.approx(1.1)
 
 

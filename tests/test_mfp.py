@@ -101,15 +101,23 @@ def np_cost(pos, sc, p=PC):
     speed_a, size = np.asarray(sc.actor_speed, float), np.asarray(sc.actor_size, float)
     lim = sc.limits
     total = 0.0
+    rho, a_acc, b, b_lead, s_stop = (
+        float(x)
+        for x in (lim.t_response, lim.a_max_long, lim.a_brake, lim.a_brake_lead, lim.s_stop)
+    )
     for k in range(50):
-        # Routine 1 at step k (DTT): the speed cap is v_lead when the lead is within s_safe
+        # Routine 1 at step k (DTT): the speed cap is v_lead when the ego is inside its
+        # lead's RSS distance; a lead overlaps the ego's width plus a 0.6 m margin
         ds = actors[k, :, 0] - pos[k, 0]
-        lane = (
-            valid[k] & (np.abs(actors[k, :, 1] - pos[k, 1]) < float(sc.lane_width) / 2) & (ds > 0)
-        )
+        reach = (float(sc.ego_size[1]) + size[:, 1]) / 2 + 0.6
+        lane = valid[k] & (np.abs(actors[k, :, 1] - pos[k, 1]) < reach) & (ds > 0)
         gaps = np.where(lane, ds - (float(sc.ego_size[0]) + size[:, 0]) / 2, np.inf)
         j = np.argmin(gaps)
-        v_cap = speed_a[k, j] if gaps[j] < float(lim.s_safe) else float(lim.v_max)
+        v_k = float(sc.ego[2]) if k == 0 else (pos[k, 0] - pos[k - 1, 0]) / 0.1
+        v_l = speed_a[k, j]
+        d_rss = v_k * rho + a_acc * rho**2 / 2 + (v_k + a_acc * rho) ** 2 / (2 * b)
+        d_safe = s_stop + max(d_rss - v_l**2 / (2 * b_lead), 0.0)
+        v_cap = v_l if gaps[j] < d_safe else float(lim.v_max)
         delta = actors[k + 1] - pos[k + 1]
         x = np.abs(delta[:, 0]) - (float(sc.ego_size[0]) + size[:, 0]) / 2
         gap = 0.5 * (x + np.sqrt(x**2 + 0.25))

@@ -13,7 +13,7 @@ import stgjax
 from stgjax import behavior, control, metrics, predict, safety
 from stgjax.types import DTT, Limits
 
-LIM = Limits.create()  # rho 0.5 s, a_acc 3, a_brake = a_brake_lead = 8 m/s^2, s_stop 2.5 m
+LIM = Limits.create(s_stop=2.5)  # rho 0.5 s, a_acc 3, a_brake = a_brake_lead = 8 m/s^2
 
 
 @pytest.mark.parametrize(
@@ -105,7 +105,8 @@ def test_predictors_by_hand():
     # 10^2 / 16 = 6.25 m and 20^2 / 16 = 25 m to a stop
     np.testing.assert_allclose(br[-1, :, 0], [106.25, 75.0], rtol=1e-6)
     np.testing.assert_array_equal(br[..., 1], np.broadcast_to(sd[:, 1], (51, 2)))
-    assert predict.futures([predict.constant_velocity, predict.constant_acceleration], sd, speed, accel, 50, 0.1).shape == (2, 51, 2, 2)  # fmt: skip
+    both = [predict.constant_velocity, predict.constant_acceleration]
+    assert predict.futures(both, sd, speed, accel, 50, 0.1).shape == (2, 51, 2, 2)
 
 
 def test_every_feasible_trajectory_ends_outside_the_safe_distance():
@@ -122,12 +123,12 @@ def test_every_feasible_trajectory_ends_outside_the_safe_distance():
         s = np.concatenate([[0.0], np.cumsum(v[1:] * 0.1)])
         pos = jnp.asarray(np.stack([s, 0 * T], 1), jnp.float32)
         gap0 = s0 - 4.5
-        if gap0 < float(safety.safe_distance(20.0, v_lead, LIM)):
+        if gap0 < float(safety.safe_distance(20.0, v_lead, sc.limits)):
             continue  # starts inside: only braking is allowed, tested elsewhere
         if bool(metrics.is_feasible(pos, sc, cfg)):
             gap_n = s0 + v_lead * 5.0 - float(pos[-1, 0]) - 4.5
             v_n = float(pos[-1, 0] - pos[-2, 0]) / 0.1
-            assert gap_n >= float(safety.safe_distance(v_n, v_lead, LIM)) - 0.05
+            assert gap_n >= float(safety.safe_distance(v_n, v_lead, sc.limits)) - 0.05
 
 
 def test_stg_plans_end_outside_the_safe_distance_of_a_constant_velocity_lead():
@@ -136,7 +137,7 @@ def test_stg_plans_end_outside_the_safe_distance_of_a_constant_velocity_lead():
     for _ in range(4):
         v_lead = rng.uniform(8.0, 16.0)
         # far enough that comfort braking keeps the ego outside: the approach speed
-        hold = float(safety.safe_distance(v_lead, v_lead, LIM))
+        hold = float(safety.safe_distance(v_lead, v_lead, stgjax.Limits.create()))
         s0 = hold + (20.0 - v_lead) ** 2 / 6.0 + 4.5 + rng.uniform(1.0, 30.0)
         actors, speed = constant_speed_actors([s0], [0.0], [v_lead])
         # one lane: the ego cannot leave the lead's lane
@@ -151,7 +152,7 @@ def test_stg_plans_end_outside_the_safe_distance_of_a_constant_velocity_lead():
         v_lead = float(sc.actor_speed[0, 0])
         gap_n = lead - pos[-1, 0] - 4.5
         v_n = (pos[-1, 0] - pos[-2, 0]) / 0.1
-        assert gap_n >= float(safety.safe_distance(v_n, v_lead, LIM)) - 0.05, i
+        assert gap_n >= float(safety.safe_distance(v_n, v_lead, sc.limits)) - 0.05, i
 
 
 def test_the_fail_safe_brakes_in_lane_when_no_plan_is_feasible():
@@ -163,8 +164,8 @@ def test_the_fail_safe_brakes_in_lane_when_no_plan_is_feasible():
     assert not bool(p.feasible)
     pos, failsafe = control.safeguard(p.positions, p.feasible, sc, SMALL)
     assert bool(failsafe)
-    # stopping in 5 - 2.5 m needs 80 m/s^2: the emergency 8 m/s^2, s = 20 t - 4 t^2
-    # until it stands at t = 2.5 s, 25 m on
+    # stopping within 5 m less a standing ego's safe distance needs > 8 m/s^2: the
+    # emergency 8 m/s^2, s = 20 t - 4 t^2 until it stands at t = 2.5 s, 25 m on
     tc = np.minimum(T, 2.5)
     np.testing.assert_allclose(np.asarray(pos[:, 0]), 20 * tc - 4 * tc**2, atol=1e-4)
     np.testing.assert_allclose(np.asarray(pos[:, 1]), 0.3, atol=1e-6)  # in lane
