@@ -291,7 +291,7 @@ def _per_density(batches, per_all) -> tuple[dict, dict, list]:
         per_scenario[density] = {
             p: {
                 name: per_all[p][name][sl].tolist()
-                for name in (*SCORES, "feasible", "collision", "kinematic_ok")
+                for name in (*SCORES, "feasible", "collision", "kinematic_ok", "keeps_distance")
             }
             for p in PLANNERS
         }
@@ -303,7 +303,14 @@ def _per_density(batches, per_all) -> tuple[dict, dict, list]:
             np.mean(per_all["STG"]["u_total"][sl] < per_all["MFP"]["u_total"][sl])
         )
         for i in np.flatnonzero(~per_all["STG"]["feasible"][sl]):
-            cause = "collision" if per_all["STG"]["collision"][start + i] else "kinematic limit"
+            j = start + i
+            cause = (
+                "collision"
+                if per_all["STG"]["collision"][j]
+                else "kinematic limit"
+                if not per_all["STG"]["kinematic_ok"][j]
+                else "into a lead's safe distance"
+            )
             failures.append(dict(density=density, index=int(i), cause=cause))
         start += k
     return results, per_scenario, failures

@@ -183,14 +183,17 @@ class Tolerance:
       speed: m/s on the speed window.
       accel: m/s^2 on the acceleration limits.
       road: m on the road bounds.
+      gap: m by which a step may take the ego deeper into a lead's safe
+        distance (``metrics.distance_violations``).
     """
 
     speed: float = 1e-2
     accel: float = 5e-2
     road: float = 1e-2
+    gap: float = 5e-2
 
     def __post_init__(self):
-        for name in ("speed", "accel", "road"):
+        for name in ("speed", "accel", "road", "gap"):
             _positive(self, name, minimum=0.0)  # NaN would switch a check off
 
 

@@ -5,6 +5,7 @@ planners are compared on identical terms.
 
 Feasibility: finite positions, no collision (the ego's and a valid actor's
 rectangles, centred on their positions, overlap in (s, d) at some k >= 1) and
+no step deeper into a lead's safe distance (``distance_violations``) and
 every step k -> k+1 kinematically allowed: the speed in the reachable window
 of ``graph.longitudinal_window`` (Routine 1's window with the safety-gap speed
 ``v_gap``, intersected with its acceleration limits; a ride at the full allowed
@@ -18,7 +19,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from stgjax import behavior, graph, potentials
+from stgjax import behavior, graph, potentials, safety
 from stgjax.config import PlannerConfig
 from stgjax.types import Metrics, Scenario
 
@@ -82,9 +83,44 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
     )
 
 
+def distance_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> jax.Array:
+    """(N,) bool, step k -> k+1 takes the ego deeper into a lead's safe distance.
+
+    ``safety.shortfall`` (how far inside its worst lead's safe distance the
+    ego is) may not grow by more than ``tolerance.gap``: a plan cannot enter a
+    lead's safe distance, by closing in or by a lateral move into another
+    lane's gap, and one that starts inside (a lead cut in or braked) must
+    brake at least as fast as the shortfall would grow.
+    """
+    vel, _, _ = kinematics(positions, scenario, cfg.dt)
+
+    def one(pos, v, act, spd, val):
+        return safety.shortfall(
+            pos,
+            v,
+            scenario.ego_size,
+            act,
+            spd,
+            val,
+            scenario.actor_size,
+            scenario.limits,
+            cfg.safety,
+        )
+
+    short = jax.vmap(one)(
+        positions, vel[:, 0], scenario.actors, scenario.actor_speed, scenario.actor_valid
+    )
+    return short[1:] > short[:-1] + cfg.tolerance.gap
+
+
 def is_feasible(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> jax.Array:
-    """() bool: finite, no collision and no kinematic violation over the horizon."""
-    bad = collisions(positions, scenario) | kinematic_violations(positions, scenario, cfg)
+    """() bool: finite, no collision, no kinematic violation and no step
+    deeper into a lead's safe distance over the horizon."""
+    bad = (
+        collisions(positions, scenario)
+        | kinematic_violations(positions, scenario, cfg)
+        | distance_violations(positions, scenario, cfg)
+    )
     return ~jnp.any(bad) & jnp.all(jnp.isfinite(positions))
 
 
@@ -125,13 +161,15 @@ def evaluate(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> Me
     jerk_norm = jnp.linalg.norm(jerk[1:], axis=-1)
     collision = jnp.any(collisions(positions, scenario))
     kinematic_ok = ~jnp.any(kinematic_violations(positions, scenario, cfg))
+    keeps_distance = ~jnp.any(distance_violations(positions, scenario, cfg))
     return Metrics(
         risk=jnp.mean(u_o),
         discomfort=jnp.mean(jerk_norm),
         distance=positions[-1, 0] - positions[0, 0],
         collision=collision,
         kinematic_ok=kinematic_ok,
-        feasible=kinematic_ok & ~collision & jnp.all(jnp.isfinite(positions)),
+        keeps_distance=keeps_distance,
+        feasible=kinematic_ok & keeps_distance & ~collision & jnp.all(jnp.isfinite(positions)),
         ttc_min=min_time_to_collision(positions, scenario, cfg.dt),
         max_accel_long=jnp.max(jnp.abs(acc[1:, 0])),
         max_accel_lat=jnp.max(jnp.abs(acc[1:, 1])),

@@ -167,3 +167,27 @@ def leads(
     lead = valid & (delta[..., 0] > 0) & is_lead(delta[..., 1], ego_size[1], actor_size[..., 1])
     gap = delta[..., 0] - (ego_size[0] + actor_size[..., 0]) / 2
     return lead, gap
+
+
+def shortfall(
+    ego_sd: jax.Array,
+    v_ego: jax.Array,
+    ego_size: jax.Array,
+    actors_sd: jax.Array,
+    actor_speed: jax.Array,
+    valid: jax.Array,
+    actor_size: jax.Array,
+    limits: Limits,
+    rule: Rule = "rss",
+) -> jax.Array:
+    """() how far the ego is inside the safe distance of its worst lead [m], 0
+    outside every lead's.
+
+    Args:
+      ego_sd: (2,) [m]; v_ego: () [m/s]; ego_size: (2,) [m];
+      actors_sd: (A, 2) [m]; actor_speed: (A,) [m/s]; valid: (A,) bool;
+      actor_size: (A, 2) [m].
+    """
+    lead, gap = leads(ego_sd, ego_size, actors_sd, actor_size, valid)
+    need = safe_distance(v_ego, actor_speed, limits, rule)
+    return jnp.max(jnp.where(lead, jnp.maximum(need - gap, 0.0), 0.0))

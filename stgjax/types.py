@@ -348,7 +348,9 @@ class Metrics:
       distance: s_N - s_0 [m].
       collision: bool, a rectangle overlap with a valid actor at some k >= 1.
       kinematic_ok: bool, speed window, accelerations and road bounds hold.
-      feasible: bool, no collision and kinematic_ok.
+      keeps_distance: bool, no step takes the ego deeper into a lead's safe
+        distance (``metrics.distance_violations``).
+      feasible: bool, no collision, kinematic_ok and keeps_distance.
       ttc_min: smallest time-to-collision with an actor ahead in the ego's
         path [s] (inf when never closing).
       max_accel_long, max_accel_lat: max |s_ddot|, |d_ddot| [m/s^2].
@@ -360,6 +362,7 @@ class Metrics:
     distance: jax.Array
     collision: jax.Array
     kinematic_ok: jax.Array
+    keeps_distance: jax.Array
     feasible: jax.Array
     ttc_min: jax.Array
     max_accel_long: jax.Array

@@ -184,3 +184,26 @@ def test_the_fail_safe_passes_a_feasible_plan_through():
     assert bool(failsafe) and np.all(np.isfinite(np.asarray(pos)))
     # without a lead the fail-safe brakes at the comfort 3 m/s^2
     np.testing.assert_allclose(float(control.fail_safe_decel(sc)), 3.0)
+
+
+def test_a_lane_change_into_a_leads_safe_distance_is_infeasible():
+    # the ego at 20 m/s in the left lane (d = 3.2), a car at 20 m/s in the middle
+    # lane 15 m ahead (bumper gap 10.5 m, well inside its 17.27 m RSS distance at
+    # equal speeds: 3 + 10 + 0.375 + 21.5^2 / 16 - 20^2 / 16); moving over into
+    # its lane takes the ego into that distance, keeping the lane does not
+    actors, speed = constant_speed_actors([15.0], [0.0], [20.0])
+    sc = stgjax.make_scenario([0.0, 3.2, 20.0, 0.0], actors, speed)
+    cfg = stgjax.PlannerConfig()
+    s = 20.0 * T
+    keep = jnp.asarray(np.stack([s, np.full_like(s, 3.2)], 1), jnp.float32)
+    # a smooth lateral move at <= 1.5 m/s^2: a cosine from 3.2 to 0 over the 5 s
+    d = 1.6 + 1.6 * np.cos(np.pi * T / 5.0)
+    move = jnp.asarray(np.stack([s, d], 1), jnp.float32)
+    assert bool(metrics.is_feasible(keep, sc, cfg))
+    assert not np.any(np.asarray(metrics.distance_violations(keep, sc, cfg)))
+    assert not bool(metrics.is_feasible(move, sc, cfg))
+    bad = np.flatnonzero(np.asarray(metrics.distance_violations(move, sc, cfg)))
+    # the car becomes a lead once |dd| < 1.8 + 0.6 = 2.4 m: d(t) < 2.4 from t = 1.67 s
+    assert bad.size and 16 <= bad[0] + 1 <= 18
+    m = stgjax.evaluate(move, sc, cfg)
+    assert not bool(m.keeps_distance) and not bool(m.feasible)
