@@ -127,6 +127,9 @@ class Run:
         conflict (overlap, or the ego inside a lead's safe distance,
         ``safety``) in its executed steps.
       failsafe: (R,) the fail-safe (``control.safeguard``) replaced the plan.
+      plans: (R, N+1, 2) the positions executed from each replan (the plan,
+        or the fail-safe's) [m]; predicted: (R, N+1, A, 2) the actors as the
+        planner saw them at each replan, NaN in empty slots [m].
       ego_speed: (T+1,) the ego's speed as SUMO reports it [m/s].
       events: one dict per scripted ``Event``: its kind and time, the actor
         (None when no actor fitted), the step it engaged (the braking's start;
@@ -150,6 +153,8 @@ class Run:
     replan_ms: np.ndarray
     conflict: np.ndarray
     failsafe: np.ndarray
+    plans: np.ndarray
+    predicted: np.ndarray
     ego_speed: np.ndarray
     events: tuple[dict, ...]
     dt: float
@@ -479,7 +484,7 @@ class _Recorder:
         self.positions, self.commanded, self.speed = [], [], []
         self.seen, self.speeds, self.sizes, self.collided = [], [], {}, []
         self.replans, self.cold, self.feasible, self.ms = [], [], [], []
-        self.conflict, self.failsafe = [], []
+        self.conflict, self.failsafe, self.plans, self.predicted = [], [], [], []
 
     def observed(self, obs: _Observation, commanded: np.ndarray) -> None:
         self.positions.append(obs.ego_sd)
@@ -513,6 +518,8 @@ class _Recorder:
             replan_ms=np.asarray(self.ms),
             conflict=np.asarray(self.conflict, bool),
             failsafe=np.asarray(self.failsafe, bool),
+            plans=np.asarray(self.plans) if self.plans else np.zeros((0, 0, 2)),
+            predicted=np.asarray(self.predicted) if self.predicted else np.zeros((0, 0, 0, 2)),
             ego_speed=np.asarray(self.speed),
             events=tuple(events),
             dt=dt,
@@ -563,6 +570,10 @@ def _loop(rec, policy, script, scenario, cfg, cc, ego_id, path, path_end, steps,
             rec.cold.append(cold)
             rec.feasible.append(ok)
             rec.failsafe.append(failsafe)
+            rec.plans.append(plan_pos)
+            rec.predicted.append(
+                np.where(np.asarray(scene.actor_valid)[..., None], np.asarray(scene.actors), np.nan)
+            )
         conflict = False
         for j in range(1, cc.execute + 1):
             if k >= steps:

@@ -103,10 +103,17 @@ def _one(job: Job, out: str, keep_trajectory: bool) -> dict:
         result["events"] = list(r.events)
         result["replan_ms_median"] = float(np.median(r.replan_ms)) if r.replan_ms.size else None
         if keep_trajectory:
+            nan_none = lambda x: np.where(np.isfinite(x), x, None).tolist()  # noqa: E731
             result["trajectory"] = dict(
                 positions=r.positions.tolist(),
-                actors=np.where(np.isfinite(r.actors), r.actors, None).tolist(),
+                actors=nan_none(r.actors),
                 actor_size=r.actor_size.tolist(),
+                actor_speed=nan_none(r.actor_speed),
+                ego_speed=r.ego_speed.tolist(),
+                replans=r.replans.tolist(),
+                failsafe=r.failsafe.tolist(),
+                plans=r.plans.tolist(),
+                predicted=nan_none(r.predicted[:, ::5]),  # every 0.5 s of each prediction
             )
         result["error"] = None
     except Exception as err:  # one failed run is reported, the others go on
@@ -207,47 +214,94 @@ def stress_markdown(results: list[dict]) -> str:
 
 
 def animate(result: dict, scenario, path: Path, every: int = 2) -> Path:
-    """A GIF of one run: the ego and the actors as rectangles, in Cartesian."""
+    """A GIF of one run in Cartesian coordinates: the ego (blue) and the actors
+    (grey) as rectangles, the ego's lead (red outline) with its gap and safe
+    distance, the plan executed from the last replan (blue line, red when the
+    fail-safe drove), the actors' predictions of that replan (dotted), and
+    below it the ego's speed over the run."""
     import jax.numpy as jnp
     import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.patches import Rectangle
 
-    from stgjax import frenet
+    from stgjax import frenet, safety
 
     traj = result["trajectory"]
-    pos = np.asarray(traj["positions"], float)
-    actors = np.asarray(traj["actors"], dtype=float)
-    size = np.asarray(traj["actor_size"], float).reshape(-1, 2)
+    as_float = lambda x: np.asarray(x, dtype=float)  # noqa: E731  (None -> nan)
+    pos, actors = as_float(traj["positions"]), as_float(traj["actors"])
+    size = as_float(traj["actor_size"]).reshape(-1, 2)
+    speed, actor_speed = as_float(traj["ego_speed"]), as_float(traj["actor_speed"])
+    replans, plans = np.asarray(traj["replans"], int), as_float(traj["plans"])
+    predicted, failsafe = as_float(traj["predicted"]), np.asarray(traj["failsafe"], bool)
     path_ = scenario.reference_path
     to_xy = lambda sd: np.asarray(frenet.to_cartesian(jnp.asarray(sd, jnp.float32), path_))  # noqa: E731
     ego_xy = to_xy(pos)
-    fig, ax = plt.subplots(figsize=(9, 2.6))
+    ego_size = np.asarray(scenario.ego_size, float)
+    lead, gap = (np.zeros(actors.shape[:2], bool), np.zeros(actors.shape[:2]))
+    if actors.shape[1]:
+        valid = np.isfinite(actors[..., 0])
+        lead, gap = safety.leads(
+            jnp.asarray(pos, jnp.float32), jnp.asarray(ego_size, jnp.float32),
+            jnp.asarray(np.nan_to_num(actors, nan=-1e6), jnp.float32),
+            jnp.asarray(size, jnp.float32), jnp.asarray(valid),
+        )  # fmt: skip
+        lead, gap = np.asarray(lead) & valid, np.asarray(gap, float)
+    fig, (ax, ax_v) = plt.subplots(
+        2, 1, figsize=(9, 4.2), height_ratios=(2.2, 1), layout="constrained"
+    )
     centres = np.asarray(scenario.lane_centers)[np.asarray(scenario.lane_valid)]
     half = float(scenario.lane_width) / 2
-    ego_len, ego_w = (float(x) for x in np.asarray(scenario.ego_size))
+    t = np.arange(len(pos)) * 0.1
+    ax_v.plot(t, speed * 3.6, color="tab:blue", lw=1.2, label="ego")
+    ax_v.set_xlabel("time [s]")
+    ax_v.set_ylabel("speed [km/h]")
+    ax_v.grid(alpha=0.3)
+    cursor = ax_v.axvline(0.0, color="k", lw=0.8)
 
     def frame(k):
         ax.clear()
         x0 = ego_xy[k, 0]
+        edges = []
         for c in (*(centres - half), centres.max() + half):
-            line = to_xy(
-                np.stack([np.linspace(pos[k, 0] - 80, pos[k, 0] + 80, 2), np.full(2, c)], -1)
-            )
+            line = to_xy(np.stack([np.linspace(pos[k, 0] - 80, pos[k, 0] + 100, 2),
+                                   np.full(2, c)], -1))  # fmt: skip
             ax.plot(line[:, 0], line[:, 1], color="0.6", lw=0.8)
-        ax.add_patch(
-            Rectangle(ego_xy[k] - [ego_len / 2, ego_w / 2], ego_len, ego_w, color="tab:blue")
-        )
+            edges.append(line[:, 1])
+        r = int(np.searchsorted(replans, k, side="right")) - 1
+        if r >= 0 and plans.size:
+            plan_xy = to_xy(plans[r])
+            label = "fail-safe (braking)" if failsafe[r] else "plan"
+            ax.plot(plan_xy[:, 0], plan_xy[:, 1], color="tab:red" if failsafe[r] else "tab:blue",
+                    lw=1.2, label=label)  # fmt: skip
+            if predicted.size:
+                for a in range(predicted.shape[2]):
+                    p = predicted[r, :, a]
+                    if np.isfinite(p[:, 0]).any():
+                        pxy = to_xy(np.nan_to_num(p))
+                        ax.plot(pxy[:, 0], pxy[:, 1], ":", color="0.3", lw=0.8,
+                                label="prediction" if a == 0 else None)  # fmt: skip
+        ax.add_patch(Rectangle(ego_xy[k] - ego_size / 2, *ego_size, color="tab:blue",
+                               label="ego"))  # fmt: skip
         ok = np.isfinite(actors[k, :, 0])
+        i_lead = int(np.argmin(np.where(lead[k], gap[k], np.inf))) if lead[k].any() else None
         if ok.any():
             xy = to_xy(np.nan_to_num(actors[k]))
             for a in np.flatnonzero(ok):
-                ax.add_patch(Rectangle(xy[a] - size[a] / 2, size[a, 0], size[a, 1], color="0.4"))
-        ax.set_xlim(x0 - 60, x0 + 80)
-        ax.set_ylim(ego_xy[k, 1] - 10, ego_xy[k, 1] + 10)
+                ax.add_patch(Rectangle(xy[a] - size[a] / 2, size[a, 0], size[a, 1], color="0.5",
+                                       ec="tab:red" if a == i_lead else None, lw=1.5))  # fmt: skip
+        text = f"t = {k * 0.1:.1f} s, ego {speed[k] * 3.6:.0f} km/h"
+        if i_lead is not None:
+            need = float(safety.safe_distance(speed[k], actor_speed[k, i_lead], scenario.limits))
+            text += f"; lead gap {gap[k, i_lead]:.1f} m (safe distance {need:.1f} m)"
+        ax.set_title(f"{result['planner']} in closed loop, {result['density']} "
+                     f"#{result['index']}: {text}", fontsize=9)  # fmt: skip
+        ax.set_xlim(x0 - 60, x0 + 100)
+        ax.set_ylim(np.min(edges) - 1.5, np.max(edges) + 3.5)  # the road, room for the legend
         ax.set_aspect(2.0)
-        ax.set_title(f"{result['planner']} in closed loop, {result['density']} #{result['index']}, "
-                     f"t = {k * 0.1:.1f} s (y x2)")  # fmt: skip
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m] (stretched x2)")
+        ax.legend(loc="upper left", fontsize=7, ncol=4)
+        cursor.set_xdata([k * 0.1, k * 0.1])
 
     anim = FuncAnimation(fig, frame, frames=range(0, len(pos), every))
     with atomic.replacing(path) as tmp:
@@ -291,7 +345,11 @@ def benchmark(args: argparse.Namespace) -> dict:
         f"{len(jobs)} runs ({len(done)} already in {out / 'runs'}), {args.workers} workers",
         flush=True,
     )
-    animated = {d: f"{d}-{picked[d][0]:03d}-STG" for d in densities if picked[d]}
+    animated = {  # the first STG run per density (its first stress event with --stress)
+        d: next(j.name for j in jobs if j.density == d and j.planner == "STG")
+        for d in densities
+        if picked[d]
+    }
     ctx = multiprocessing.get_context("spawn")
     tries = 0
     while todo and tries < 2:  # a worker that dies takes its pool down: start another once
@@ -369,7 +427,8 @@ def benchmark(args: argparse.Namespace) -> dict:
                 batch = stgjax.scenarios.traffic(
                     d, args.pool, seed=args.seed, cache_path=args.cache
                 )
-                animate(r, stgjax.index(batch, r["index"]), out / f"closed_loop_{d}.gif")
+                tail = f"_{r['stress']}" if r.get("stress") else ""
+                animate(r, stgjax.index(batch, r["index"]), out / f"closed_loop_{d}{tail}.gif")
     print(text)
     print(
         f"wrote {out / 'closed_loop.md'}, {out / 'closed_loop.json'} and the figures; {wall:.0f} s"

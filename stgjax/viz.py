@@ -40,34 +40,44 @@ def box_plots(
         ("distance", "Longitudinal distance [m]"),
     ),
 ):
-    """Box plots of each metric per density and planner.
+    """Box plots of each metric per density and planner, outliers drawn and
+    each box's sample count written under it.
 
     Args:
       values: ``values[density][planner][metric]`` -> 1-D array over the
-        successful plans.
+        successful plans (or runs); ``metrics``: (name, y-axis label).
     """
     densities = list(values)
     planners = list(next(iter(values.values())))
-    fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 4))
+    fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 4), layout="constrained")
     width = 0.8 / len(planners)
     for ax, (name, label) in zip(np.atleast_1d(axes), metrics, strict=True):
         for j, planner in enumerate(planners):
-            data = [np.asarray(values[d][planner][name]) for d in densities]
+            data = [np.asarray(values[d][planner][name], float) for d in densities]
+            data = [x[np.isfinite(x)] for x in data]
             pos = np.arange(len(densities)) + (j - (len(planners) - 1) / 2) * width
+            color = COLORS.get(planner, "grey")
             bp = ax.boxplot(
                 [x if x.size else [np.nan] for x in data], positions=pos, widths=width * 0.9,
-                patch_artist=True, showfliers=False,
+                patch_artist=True, showfliers=True,
+                flierprops=dict(marker=".", markersize=4, markeredgecolor=color),
             )  # fmt: skip
             for box in bp["boxes"]:
-                box.set_facecolor(COLORS.get(planner, "grey"))
+                box.set_facecolor(color)
                 box.set_alpha(0.6)
+            for x, n in zip(pos, (len(d) for d in data), strict=True):
+                ax.annotate(
+                    f"n={n}", (x, 0), xycoords=("data", "axes fraction"), xytext=(0, 2),
+                    textcoords="offset points", ha="center", va="bottom", fontsize=7,
+                )  # fmt: skip
         ax.set_xticks(np.arange(len(densities)), densities)
-        ax.set_title(label)
+        ax.set_xlabel("traffic density")
+        ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     handles = [
         plt.Rectangle((0, 0), 1, 1, color=COLORS.get(p, "grey"), alpha=0.6) for p in planners
     ]
-    fig.legend(handles, planners, loc="upper center", ncol=len(planners))
+    fig.legend(handles, planners, loc="outside upper center", ncol=len(planners))
     return fig
 
 

@@ -114,6 +114,7 @@ def test_scores_by_hand():
         sumo_collision=np.zeros(10, bool), replans=np.array([0, 5]), cold=np.array([True, True]),
         feasible=np.array([True, True]), replan_ms=np.array([1.0, 1.0]),
         conflict=np.array([False, True]), failsafe=np.array([False, True]),
+        plans=np.zeros((2, 51, 2)), predicted=np.zeros((2, 51, 24, 2)),
         ego_speed=np.full(11, 10.0), events=(), dt=0.1, ended="duration",
     )  # fmt: skip
     scenario = stgjax.make_scenario([0.0, 0.0, 10.0, 0.0])  # lanes at -3.2, 0, 3.2
