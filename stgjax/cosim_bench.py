@@ -80,6 +80,11 @@ class Job:
 
 
 def _init_worker() -> None:
+    """A worker: ends with its parent (a killed bench leaves no worker or SUMO
+    behind), JAX on the CPU, no display."""
+    from stgjax.scenarios import simulate
+
+    simulate.exit_with_parent()
     os.environ.setdefault("MPLBACKEND", "Agg")
     import jax
 

@@ -3,10 +3,12 @@
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import jax
@@ -207,3 +209,38 @@ def test_distributed_flags_are_checked(argv, match, capsys):
     with pytest.raises(SystemExit):
         bench.parse(argv)
     assert match in capsys.readouterr().err
+
+
+def test_closed_loop_workers_end_when_the_bench_is_killed(tmp_path):
+    # a parent starts a worker pool as the closed-loop bench does, prints the
+    # worker's pid and is killed with SIGKILL (no chance to end its children)
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "import concurrent.futures as cf, multiprocessing, os, time\n"
+        "from stgjax import cosim_bench\n"
+        "if __name__ == '__main__':\n"
+        "    ctx = multiprocessing.get_context('spawn')\n"
+        "    init = cosim_bench._init_worker\n"
+        "    pool = cf.ProcessPoolExecutor(1, mp_context=ctx, initializer=init)\n"
+        "    print(pool.submit(os.getpid).result(), flush=True)\n"
+        "    time.sleep(60)\n"
+    )
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    worker = int(parent.stdout.readline())
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+
+    def alive(pid):  # a zombie (ended, not yet reaped by whoever adopted it) is not
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0] != "Z"
+        except (FileNotFoundError, IndexError):
+            return False
+
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline:
+        if not alive(worker):
+            break
+        time.sleep(0.2)
+    else:
+        os.kill(worker, signal.SIGKILL)
+        raise AssertionError(f"worker {worker} outlived its killed parent by 10 s")

@@ -363,7 +363,7 @@ def run_task(job: TaskJob) -> dict:
         return {"actors": {}, "ego": None, "error": f"{type(err).__name__}: {err}"}
 
 
-def _exit_with_parent(period: float = 0.5) -> None:
+def exit_with_parent(period: float = 0.5) -> None:
     """Ends this process when the process that started it is gone (killed
     without the chance to end its children), so no SUMO run is orphaned."""
     parent = os.getppid()
@@ -379,7 +379,7 @@ def _exit_with_parent(period: float = 0.5) -> None:
 def main(argv: list[str]) -> int:
     """``simulate.py JOB.json OUT.pkl``: run one job (a ``Job`` or a
     ``TaskJob``), write its result to OUT.pkl."""
-    _exit_with_parent()
+    exit_with_parent()
     spec = json.loads(Path(argv[0]).read_text())
     if "actors" in spec:
         result = run_task(TaskJob.from_dict(spec))
