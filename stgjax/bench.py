@@ -19,7 +19,6 @@ import json
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -483,17 +482,6 @@ def markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _unwritable(folder: Path) -> str | None:
-    """Why files cannot be written into ``folder`` (created if missing), or None."""
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as err:
-        return err.strerror or type(err).__name__
-    return None
-
-
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="python -m stgjax.bench",
@@ -538,9 +526,13 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         args.replan_iters = min(args.replan_iters, 2)
     from stgjax.scenarios import DENSITIES
 
+    if not args.densities:
+        parser.error(f"--densities: give at least one of {', '.join(DENSITIES)}")
     for d in args.densities:
         if d not in DENSITIES:
             parser.error(f"--densities: unknown density {d!r}; use {', '.join(DENSITIES)}")
+    if not 0 <= args.seed < 2**32:
+        parser.error(f"--seed {args.seed}: must be in [0, 2**32) (the planner's key is 32 bits)")
     if args.n_per_density <= 0:
         parser.error("--n-per-density must be positive")
     if args.iters is not None and args.iters <= 0:
@@ -551,11 +543,13 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error(f"--devices {args.devices}: must be positive (or leave it out for all)")
     if args.num_processes is not None and args.num_processes <= 0:
         parser.error(f"--num-processes {args.num_processes}: must be positive")
-    folders = [("--out", Path(args.out))]
+    from stgjax.scenarios import cache_dir
+
+    folders = [("--out", Path(args.out)), ("--cache", cache_dir(args.cache))]
     if args.json:
         folders.append(("--json", Path(args.json).parent))
     for flag, folder in folders:
-        if problem := _unwritable(folder):
+        if problem := atomic.unwritable(folder):
             parser.error(f"{flag}: cannot write to {folder} ({problem}); pass a writable path")
     if args.json and Path(args.json).is_dir():
         parser.error(f"--json {args.json} is a folder; pass a file name such as bench.json")

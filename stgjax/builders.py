@@ -91,8 +91,8 @@ def make_scenario(
     Raises:
       ValueError: naming the field at fault.
     """
-    if not isinstance(horizon, int | np.integer) or horizon <= 0:
-        raise ValueError(f"horizon={horizon} must be a positive int")
+    if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon <= 0:
+        raise ValueError(f"horizon={horizon!r} must be a positive int (steps)")
     if max_actors < MIN_MAX_ACTORS:
         raise ValueError(f"max_actors={max_actors} must be >= {MIN_MAX_ACTORS}")
     if not (isinstance(dt, int | float | np.floating) and np.isfinite(dt) and dt > 0):

@@ -20,7 +20,6 @@ import json
 import multiprocessing
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -470,6 +469,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         help="stress runs instead: a lead braking at 8 m/s² to a stop, a cut-in at 5-8 m",
     )
     args = ap.parse_args(argv)
+    if not any(d.strip() for d in args.densities.split(",")):
+        ap.error(f"--densities: give at least one of {', '.join(DENSITIES)}")
     for d in args.densities.split(","):
         if d.strip() and d.strip() not in DENSITIES:
             ap.error(f"--densities: unknown density {d!r}; use {', '.join(DENSITIES)}")
@@ -480,12 +481,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         ap.error("--duration must be a positive, finite number of seconds")
     if args.execute > 50:
         ap.error("--execute must be at most the horizon (50 steps)")
-    try:
-        Path(args.out).mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=args.out):
-            pass
-    except OSError as err:
-        ap.error(f"--out: cannot write to {args.out} ({err.strerror}); pass a writable folder")
+    from stgjax.scenarios import cache_dir
+
+    for flag, folder in (("--out", Path(args.out)), ("--cache", cache_dir(args.cache))):
+        if problem := atomic.unwritable(folder):
+            ap.error(f"{flag}: cannot write to {folder} ({problem}); pass a writable folder")
     return args
 
 

@@ -156,6 +156,17 @@ def evaluate(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> Me
       k = 1..N [m/s^3]; distance = s_N - s_0 [m]; collision, kinematic_ok,
       feasible; ttc_min [s]; max |accelerations| [m/s^2] and max |J|.
     """
+    n1 = scenario.actors.shape[-3]
+    if positions.shape != (n1, 2):
+        raise ValueError(
+            f"positions has shape {positions.shape}; evaluate scores one (N+1, 2) = ({n1}, 2) "
+            "trajectory of (s, d) that starts at the ego (k = 0); vmap it for a batch"
+        )
+    if cfg.horizon + 1 != n1:
+        raise ValueError(
+            f"PlannerConfig.horizon={cfg.horizon} but the scenario has {n1 - 1} steps: use "
+            f"PlannerConfig(horizon={n1 - 1}) or a scenario of that horizon"
+        )
     u_o, _ = potentials.trajectory_potentials(positions, scenario, cfg)
     _, acc, jerk = kinematics(positions, scenario, cfg.dt)
     jerk_norm = jnp.linalg.norm(jerk[1:], axis=-1)

@@ -424,9 +424,20 @@ _optimise_jit = jax.jit(_optimise_numbers, static_argnames=("cfg", "differentiab
 _init_jit = jax.jit(_init, static_argnames="cfg")
 
 
-def default_key(key: jax.Array | None) -> jax.Array:
-    """``key``, or ``jax.random.key(0)`` when None."""
-    return jax.random.key(0) if key is None else key
+def default_key(key: jax.Array | int | None) -> jax.Array:
+    """``key``; ``jax.random.key(key)`` for an int seed in [0, 2**32);
+    ``jax.random.key(0)`` when None."""
+    if key is None:
+        return jax.random.key(0)
+    if isinstance(key, bool) or (isinstance(key, int | np.integer) and not 0 <= key < 2**32):
+        raise ValueError(f"key={key!r}: pass a jax.random.key(...) or an int seed in [0, 2**32)")
+    if isinstance(key, int | np.integer):
+        return jax.random.key(int(key))
+    if not hasattr(key, "dtype"):
+        raise ValueError(
+            f"key={key!r} ({type(key).__name__}): pass a jax.random.key(...) or an int seed"
+        )
+    return key
 
 
 def key_data(key: jax.Array | None) -> jax.Array:

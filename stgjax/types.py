@@ -117,6 +117,11 @@ class Limits:
                 raise ValueError(f"limits.{name}={values[name]} must be > 0")
         if v_min > v_max:
             raise ValueError(f"limits.v_min={v_min} exceeds limits.v_max={v_max}: swap them")
+        if v_rec > v_max:
+            raise ValueError(
+                f"limits.v_rec={v_rec} exceeds limits.v_max={v_max}: the recommended speed "
+                "must be legal; lower v_rec or raise v_max"
+            )
         return cls(**{k: jnp.float32(v) for k, v in values.items()})
 
 

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import constant_speed_actors
@@ -41,6 +42,7 @@ def make(**kw):
         (dict(reference_path=np.zeros((0, 2))), "reference_path"),
         (dict(dt=0.0), "dt"),
         (dict(reference_path=np.zeros((1, 2))), "reference_path"),
+        (dict(horizon=True), "horizon"),
     ],
 )
 def test_make_scenario_rejects(kw, field):
@@ -55,6 +57,9 @@ def test_make_scenario_rejects(kw, field):
         (dict(a_max_long=-1.0), "a_max_long"),
         (dict(s_safe=np.inf), "s_safe"),
         (dict(v_max=0.0), "v_max"),
+        (dict(v_rec=50.0), "v_rec"),
+        (dict(a_brake=0.0), "a_brake"),
+        (dict(t_response=-0.1), "t_response"),
     ],
 )
 def test_limits_reject(kw, field):
@@ -148,6 +153,8 @@ def _cli(*args, env=None):
         (["--devices", "-1"], "--devices"),
         (["--iters", "0"], "--iters"),
         (["--densities", "low,rush"], "rush"),
+        (["--densities", ""], "at least one"),
+        (["--seed", str(2**32)], "--seed"),
     ],
 )
 def test_bench_arguments_are_checked_before_any_work(tmp_path, capsys, args, match):
@@ -217,3 +224,50 @@ def test_scenario_time_step_must_match_the_config():
         stgjax.plan(sc, stgjax.PlannerConfig())
     with pytest.raises(ValueError, match="dt"):
         stgjax.plan_batch(stgjax.stack([make(), sc]), stgjax.PlannerConfig())
+
+
+def test_a_cache_that_cannot_hold_files_is_named_before_any_work(tmp_path, capsys, monkeypatch):
+    from stgjax import cosim_bench
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    monkeypatch.setenv("STGJAX_CACHE", str(blocker))  # a regular file, not a folder
+    for parse in (
+        lambda: bench.parse(["--out", str(tmp_path / "out")]),
+        lambda: cosim_bench.parse(["--out", str(tmp_path / "out")]),
+        lambda: scenarios_cli.main(["generate"]),
+    ):
+        with pytest.raises(SystemExit) as exit_:
+            parse()
+        err = capsys.readouterr().err
+        assert exit_.value.code == 2 and "--cache" in err and str(blocker) in err
+
+
+def test_closed_loop_bench_arguments_are_named(tmp_path, capsys):
+    from stgjax import cosim_bench
+
+    for extra, match in ((["--duration", "inf"], "--duration"), (["--densities", ","], "at least")):
+        with pytest.raises(SystemExit) as exit_:
+            cosim_bench.parse(["--out", str(tmp_path), "--cache", str(tmp_path), *extra])
+        assert exit_.value.code == 2 and match in capsys.readouterr().err
+
+
+def test_an_int_seed_is_a_key_and_other_keys_are_named():
+    sc = stgjax.make_scenario([0.0, 0.0, 15.0, 0.0])
+    from stgjax import planner
+
+    np.testing.assert_array_equal(
+        jax.random.key_data(planner.default_key(3)), jax.random.key_data(jax.random.key(3))
+    )
+    for bad in (-1, 2**32, "zero", 1.5):
+        with pytest.raises(ValueError, match="key"):
+            stgjax.plan(sc, stgjax.PlannerConfig(), bad)
+
+
+def test_evaluate_names_positions_and_horizon_mismatches():
+    sc = stgjax.make_scenario([0.0, 0.0, 15.0, 0.0])
+    good = jnp.zeros((51, 2))
+    with pytest.raises(ValueError, match="positions"):
+        stgjax.evaluate(good[:50], sc, stgjax.PlannerConfig())
+    with pytest.raises(ValueError, match="horizon"):
+        stgjax.evaluate(good, sc, stgjax.PlannerConfig(horizon=40))

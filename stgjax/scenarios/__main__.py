@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from stgjax import scenarios
+from stgjax import atomic, scenarios
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,6 +40,9 @@ def main(argv: list[str] | None = None) -> int:
                 gen.error(f"--density: unknown {name!r}; use {known} or all")
         if args.n <= 0:
             gen.error(f"--n {args.n}: must be a positive number of scenarios")
+        if problem := atomic.unwritable(scenarios.cache_dir(args.cache)):
+            folder = scenarios.cache_dir(args.cache)
+            gen.error(f"--cache / $STGJAX_CACHE: cannot write to {folder} ({problem})")
         if args.workers is not None and args.workers <= 0:
             gen.error(f"--workers {args.workers}: must be positive (or leave it out)")
         for name in names:
