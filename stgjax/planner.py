@@ -550,6 +550,57 @@ def plan(
     return jax.tree.map(lambda x: x[0], out)
 
 
+def _shapes(tree: Any) -> Any:
+    return jax.tree.map(lambda x: tuple(jnp.shape(x)), tree)
+
+
+_WARM_START_SHAPES: dict = {}
+
+
+def _warm_start_shapes(static: PlannerConfig, layout: tuple, scene: Scenario) -> Any:
+    """The (params, opt_state) shapes ``init`` makes, once per config and padding."""
+    if (static, layout) not in _WARM_START_SHAPES:
+        _WARM_START_SHAPES[static, layout] = jax.eval_shape(
+            lambda k: _init(scene, static, k), jax.random.key(0)
+        )
+    return _WARM_START_SHAPES[static, layout]
+
+
+def check_warm_start(scenario: Scenario, cfg: PlannerConfig, params: Any, opt_state: Any) -> None:
+    """Names a warm start that does not fit ``cfg``: weights of another
+    ``ModelConfig``, weights and optimiser state swapped, or None.
+
+    The weights do not depend on the padding (the network's weights are per
+    node and edge type, not per actor slot), so weights fitted on a scenario
+    padded to another ``max_actors`` are a valid start.
+    """
+    scene = scenario.replace(meta=())
+    layout = tuple(jnp.shape(x) for x in jax.tree.leaves(scene))
+    want_params, want_state = _warm_start_shapes(cfg.static(), layout, scene)
+    for name, got, want in (("params", params, want_params), ("opt_state", opt_state, want_state)):
+        if got is None:
+            raise ValueError(
+                f"replan: {name} is None; pass the previous plan's .params and .opt_state "
+                "(or stgjax.init(scenario, cfg) for a first plan)"
+            )
+        if jax.tree.structure(got) != jax.tree.structure(want):
+            swapped = jax.tree.structure(got) == jax.tree.structure(
+                want_state if name == "params" else want_params
+            )
+            hint = (
+                "params and opt_state are swapped: replan(scenario, cfg, plan.params, "
+                "plan.opt_state)"
+                if swapped
+                else f"it was not made for this config's {type(cfg.model).__name__}"
+            )
+            raise ValueError(f"replan: {name} does not have the planner's structure: {hint}")
+        if _shapes(got) != _shapes(want):
+            raise ValueError(
+                f"replan: {name} has other shapes than cfg.model={cfg.model} makes: the weights "
+                "come from another ModelConfig; replan with the config they were planned with"
+            )
+
+
 def replan(
     scenario: Scenario,
     cfg: PlannerConfig,
@@ -570,6 +621,7 @@ def replan(
     early stop are ``while_loop``s.
     """
     check_inputs(scenario, cfg, batched=False)
+    check_warm_start(scenario, cfg, params, opt_state)
     static, traced = split(cfg)
     numbers = cfg.numbers() if traced else {}
     return _optimise_jit(

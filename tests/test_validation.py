@@ -271,3 +271,20 @@ def test_evaluate_names_positions_and_horizon_mismatches():
         stgjax.evaluate(good[:50], sc, stgjax.PlannerConfig())
     with pytest.raises(ValueError, match="horizon"):
         stgjax.evaluate(good, sc, stgjax.PlannerConfig(horizon=40))
+
+
+def test_replan_names_a_warm_start_that_does_not_fit():
+    from conftest import SMALL
+
+    sc = stgjax.make_scenario([0.0, 0.0, 15.0, 0.0])
+    params, opt_state = stgjax.init(sc, SMALL, jax.random.key(0))
+    wide = SMALL.replace(model=stgjax.ModelConfig(n_virtual=5, width=32, heads=2, mlp_hidden=32))
+    with pytest.raises(ValueError, match="ModelConfig"):
+        stgjax.replan(sc, wide, params, opt_state)
+    with pytest.raises(ValueError, match="swapped"):
+        stgjax.replan(sc, SMALL, opt_state, params)
+    with pytest.raises(ValueError, match="params is None"):
+        stgjax.replan(sc, SMALL, None, opt_state)
+    # weights do not depend on the padding: a scenario with more slots accepts them
+    more = stgjax.make_scenario([0.0, 0.0, 15.0, 0.0], max_actors=32)
+    assert stgjax.replan(more, SMALL.replace(iters=2), params, opt_state).positions.shape == (51, 2)
