@@ -299,3 +299,15 @@ def test_sigterm_ends_the_sumo_children_and_removes_the_temporary_folder(tmp_pat
     time.sleep(1.0)
     assert not [c for c in children if Path(f"/proc/{c}").exists()]
     assert not list(tmp.iterdir())  # the run's temporary folder is gone
+
+
+def test_a_moved_cache_still_names_its_network(cache, medium, tmp_path):
+    import shutil
+
+    moved = tmp_path / "moved"
+    shutil.copytree(cache, moved)
+    again = scenarios.traffic("medium", 6, seed=3, cache_path=moved, progress=False)
+    chex.assert_trees_all_equal(again.actors, medium.actors)  # the same scenarios
+    for i in range(6):
+        net = Path(dict(stgjax.index(again, i).meta)["net_file"])
+        assert net.is_file() and moved in net.parents

@@ -212,8 +212,11 @@ def _traffic(density, n, seed, net, root, cache, workers, progress, max_actors):
         for k in FIELDS:
             merged.setdefault(k, []).append(arrays[k])
         metas += json.loads(str(arrays["meta"]))
+    # the chunks were simulated on this network (their keys hold its content), but
+    # a cache that moved since holds it under another path: point at today's
+    metas = [{**m, "net_file": str(net)} for m in metas[:n]]
     stacked = {k: np.concatenate(v)[:n] for k, v in merged.items()}
-    return assemble(stacked, metas[:n])
+    return assemble(stacked, metas)
 
 
 def _generate(run: _Run, results: dict, first_chunk: int, missing: int) -> None:
