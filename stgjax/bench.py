@@ -485,16 +485,22 @@ def markdown(report: dict) -> str:
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="python -m stgjax.bench",
-        description=__doc__.split("\n")[0],
+        description=__doc__.split("\n")[0].replace("``", ""),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    parser.add_argument("--n-per-density", type=int, default=100, help="scenarios per density")
+    parser.add_argument(
+        "--n", "--n-per-density", dest="n_per_density", type=int, default=100,
+        help="scenarios per density",
+    )  # fmt: skip
     parser.add_argument(
         "--iters", type=int, default=None, help="optimiser steps K (None: PlannerConfig's 30)"
     )
     parser.add_argument("--seed", type=int, default=0, help="scenario and planner seed")
     parser.add_argument("--densities", default="low,medium,high", help="comma list")
-    parser.add_argument("--virtual-nodes", choices=("kinematic", "paper"), default="kinematic")
+    parser.add_argument(
+        "--virtual-nodes", choices=("kinematic", "paper"), default="kinematic",
+        help="kinematic: reachable windows (feasible by construction); paper: eqs. (5)-(10)",
+    )  # fmt: skip
     parser.add_argument(
         "--devices", type=int, default=None, help="local devices (None: all; 2 on a CPU)"
     )
@@ -516,8 +522,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         "jax.distributed", "one process per host; every process runs the same command"
     )
     dist.add_argument("--coordinator", default=None, help="HOST:PORT of process 0")
-    dist.add_argument("--num-processes", type=int, default=None)
-    dist.add_argument("--process-id", type=int, default=None)
+    dist.add_argument("--num-processes", type=int, default=None, help="processes in all")
+    dist.add_argument("--process-id", type=int, default=None, help="this process, 0..N-1")
     args = parser.parse_args(argv)
     args.densities = [d.strip() for d in args.densities.split(",") if d.strip()]
     if args.quick:

@@ -445,7 +445,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
     ap = argparse.ArgumentParser(
         prog="python -m stgjax.cosim_bench",
-        description=__doc__.splitlines()[0],
+        description=__doc__.splitlines()[0].replace("``", ""),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     ap.add_argument("--densities", default="low,medium,high", help="comma list")

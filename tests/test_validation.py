@@ -178,7 +178,7 @@ def test_bench_unwritable_out_fails_before_any_work(tmp_path, capsys):
 
 def test_generate_arguments_are_checked_before_any_work(tmp_path, capsys):
     base = ["generate", "--cache", str(tmp_path)]
-    for extra, match in ((["--workers", "-1"], "--workers"), (["--density", "low,rush"], "rush")):
+    for extra, match in ((["--workers", "-1"], "--workers"), (["--densities", "low,rush"], "rush")):
         with pytest.raises(SystemExit) as exit_:
             scenarios_cli.main([*base, *extra])
         assert exit_.value.code == 2 and match in capsys.readouterr().err
@@ -193,6 +193,29 @@ def test_help_shows_defaults(capsys):
     with pytest.raises(SystemExit):
         scenarios_cli.main(["generate", "--help"])
     assert "default: all" in capsys.readouterr().out
+
+
+def test_one_spelling_per_flag_and_help_for_every_option(tmp_path, capsys):
+    from stgjax import cosim_bench
+
+    common = ["--n", "3", "--densities", "low", "--cache", str(tmp_path)]
+    assert bench.parse([*common, "--out", str(tmp_path)]).n_per_density == 3
+    assert cosim_bench.parse([*common, "--out", str(tmp_path)]).n == 3
+    for show in (
+        lambda: bench.parse(["--help"]),
+        lambda: cosim_bench.parse(["--help"]),
+        lambda: scenarios_cli.main(["generate", "--help"]),
+    ):
+        with pytest.raises(SystemExit):
+            show()
+        out = capsys.readouterr().out
+        assert "``" not in out and "--densities" in out and "--n " in out
+        # an option's help follows it on its line (after two spaces) or on the next one
+        lines = out.splitlines() + [""]
+        for i, ln in enumerate(lines):
+            if ln.strip().startswith("--") and "  " not in ln.strip():
+                nxt = lines[i + 1].strip()
+                assert nxt and not nxt.startswith("-"), f"no help for {ln.strip()}"
 
 
 def test_inspect_reports_corrupt_files_and_counts_nothing_from_them(tmp_path, capsys):

@@ -12,15 +12,20 @@ from stgjax import atomic, scenarios
 def main(argv: list[str] | None = None) -> int:
     fmt = argparse.ArgumentDefaultsHelpFormatter
     parser = argparse.ArgumentParser(
-        prog="python -m stgjax.scenarios", description=__doc__, formatter_class=fmt
+        prog="python -m stgjax.scenarios",
+        description=__doc__.replace("``", ""),
+        formatter_class=fmt,
     )
     sub = parser.add_subparsers(dest="command", required=True)
     gen = sub.add_parser(
         "generate", help="simulate driving-through-traffic scenarios", formatter_class=fmt
     )
-    gen.add_argument("--density", default="all", help="comma list of low, medium, high; or all")
+    gen.add_argument(
+        "--densities", "--density", dest="density", default="all",
+        help="comma list of low, medium, high; or all",
+    )  # fmt: skip
     gen.add_argument("--n", type=int, default=100, help="scenarios per density")
-    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--seed", type=int, default=0, help="scenario seed")
     gen.add_argument("--net-file", default=None, help="a SUMO .net.xml (None: the highway)")
     cache_help = "cache folder (None: $STGJAX_CACHE or ~/.cache/stgjax)"
     gen.add_argument("--cache", default=None, help=cache_help)
@@ -37,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
         for name in names:
             if name not in scenarios.DENSITIES:
                 known = ", ".join(scenarios.DENSITIES)
-                gen.error(f"--density: unknown {name!r}; use {known} or all")
+                gen.error(f"--densities: unknown {name!r}; use {known} or all")
         if args.n <= 0:
             gen.error(f"--n {args.n}: must be a positive number of scenarios")
         if problem := atomic.unwritable(scenarios.cache_dir(args.cache)):
