@@ -43,6 +43,8 @@ DEFAULT_MAX_ACTORS = 24  # A, actor slots
 DEFAULT_CAR_SIZE = (4.5, 1.8)  # (length, width) [m], also of empty slots
 MIN_MAX_ACTORS = 20
 DEFAULT_MAX_LANES = 6
+# m: beyond it float32 spacing exceeds 1 mm (np.spacing(np.float32(16384)) = 2e-3)
+S_LIMIT = 16384.0
 
 
 @flax.struct.dataclass
@@ -290,6 +292,34 @@ class Scenario:
             raise ValueError(
                 f"Scenario.ego d={ego[..., 1][off].ravel()[0]:.3g} m puts the ego's centre off "
                 "the road (outside its lanes); start it on a lane or widen lane_centers"
+            )
+        centres = np.asarray(self.lane_centers)
+        lane_valid = np.asarray(self.lane_valid, bool)
+        off_lane = np.abs(ego[..., 1:2] - centres) > (
+            np.asarray(self.lane_width)[..., None] / 2 + half_width[..., None]
+        )
+        if np.any(np.all(off_lane | ~lane_valid, axis=-1)):
+            raise ValueError(
+                "Scenario.ego d is on no lane (its body touches none of lane_centers at "
+                "lane_width): start it on a lane, or give lane_centers that cover it"
+            )
+        path_s = np.where(
+            np.asarray(self.reference_path.valid), np.asarray(self.reference_path.s), np.nan
+        )
+        s_lo, s_hi = np.nanmin(path_s, axis=-1), np.nanmax(path_s, axis=-1)
+        outside = (ego[..., 0] < s_lo) | (ego[..., 0] > s_hi)
+        if np.any(outside):
+            raise ValueError(
+                f"Scenario.ego s={ego[..., 0][outside].ravel()[0]:.6g} m lies outside the "
+                f"reference path's arc lengths [{np.min(s_lo):.6g}, {np.max(s_hi):.6g}] m: "
+                "extend the path (reference_path) or start the ego on it"
+            )
+        far = np.abs(ego[..., 0]) >= S_LIMIT
+        if np.any(far):
+            raise ValueError(
+                f"Scenario.ego s={ego[..., 0][far].ravel()[0]:.6g} m: float32 positions are "
+                f"coarser than 1 mm beyond |s| = {S_LIMIT:g} m; measure s from a nearer "
+                "origin (a path that starts closer to the ego)"
             )
         lim = jax.tree.map(np.asarray, self.limits)
         if np.any(lim.v_min > lim.v_max):

@@ -43,6 +43,12 @@ def make(**kw):
         (dict(dt=0.0), "dt"),
         (dict(reference_path=np.zeros((1, 2))), "reference_path"),
         (dict(horizon=True), "horizon"),
+        (dict(ego=[3000.0, 0.0, 20.0, 0.0]), "outside the reference path"),  # path: 2500 m
+        (dict(ego=[0.0, 5.0, 20.0, 0.0], lane_centers=(-10.0, 0.0, 10.0)), "on no lane"),
+        (
+            dict(ego=[1e7, 0.0, 20.0, 0.0], reference_path=np.array([[0.0, 0.0], [2e7, 0.0]])),
+            "coarser than 1 mm",
+        ),
     ],
 )
 def test_make_scenario_rejects(kw, field):
