@@ -43,6 +43,7 @@ from stgjax.types import DEFAULT_CAR_SIZE, Scenario
 
 TTC_BOUND = 1.5  # s, nuPlan's time-to-collision bound
 Predictor = predict.Predictor
+DEFAULT_PREDICTOR = predict.held_acceleration(2.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -379,7 +380,7 @@ def run(
     cc: CosimConfig | None = None,
     key: jax.Array | None = None,
     *,
-    predictor: Predictor = predict.constant_acceleration,
+    predictor: Predictor = DEFAULT_PREDICTOR,
     events: tuple[Event, ...] = (),
 ) -> Run:
     """Drives ``scenario``'s ego in closed loop in SUMO (see the module docstring).
@@ -392,7 +393,11 @@ def run(
       cc: the run's ``CosimConfig``.
       key: PRNG key of STG's plans from scratch.
       predictor: ``predict.Predictor``, ``(sd (n, 2), speed (n,), accel (n,),
-        horizon, dt) -> (N+1, n, 2)``; the measured acceleration by default.
+        horizon, dt) -> (N+1, n, 2)``; by default the measured acceleration held
+        for 2 s (``predict.held_acceleration``). The acceleration is measured
+        as the change of speed over the last ``ACCEL_WINDOW`` steps: SUMO's
+        own per-step acceleration carries its drivers' dawdling (-3 m/s^2
+        spikes of cars that keep their speed).
       events: scripted actor events (``Event``).
 
     Raises:
@@ -535,7 +540,9 @@ def _move_ego(ego_id: str, plan_pos: np.ndarray, j: int, path, ego_len: float, d
     target = plan_pos[j]
     vel = (plan_pos[j] - plan_pos[j - 1]) / dt
     s_head = float(heading_at(jnp.float32(target[0]), path))
-    theta = s_head + np.arctan2(vel[1], max(vel[0], 1e-3))
+    # heading from the velocity; near standstill the lateral rounding of a stopped
+    # plan would swing it (and the front bumper SUMO places) sideways: damp it
+    theta = s_head + np.arctan2(vel[1], max(vel[0], 1.0))
     centre = np.asarray(to_xy(jnp.asarray(target, jnp.float32), path), np.float64)
     front = centre + np.array([np.cos(theta), np.sin(theta)]) * ego_len / 2
     angle = float(np.degrees(np.pi / 2 - theta) % 360.0)
@@ -543,6 +550,24 @@ def _move_ego(ego_id: str, plan_pos: np.ndarray, j: int, path, ego_len: float, d
         ego_id, "", -1, float(front[0]), float(front[1]), angle=angle, keepRoute=2
     )
     libsumo.vehicle.setSpeed(ego_id, float(np.hypot(*vel)))
+
+
+ACCEL_WINDOW = 5  # steps (0.5 s) over which an actor's acceleration is measured
+
+
+def _measured_accel(rec: _Recorder, obs: _Observation, dt: float) -> np.ndarray:
+    """(n,) each actor's change of speed over the last ``ACCEL_WINDOW`` steps
+    [m/s^2]; SUMO's per-step value for an actor seen for less long."""
+    if len(rec.speeds) <= ACCEL_WINDOW:
+        return obs.accel
+    then = rec.speeds[-1 - ACCEL_WINDOW]
+    return np.asarray(
+        [
+            (obs.along[i] - then[a]) / (ACCEL_WINDOW * dt) if a in then else obs.accel[i]
+            for i, a in enumerate(obs.ids)
+        ],
+        np.float64,
+    )
 
 
 def _loop(rec, policy, script, scenario, cfg, cc, ego_id, path, path_end, steps, predictor) -> str:
@@ -562,6 +587,7 @@ def _loop(rec, policy, script, scenario, cfg, cc, ego_id, path, path_end, steps,
         if state[0] + state[2] * n * dt > path_end or ego_id not in v.getIDList():
             return "end of road"
         if policy is not None:
+            obs = dataclasses.replace(obs, accel=_measured_accel(rec, obs, dt))
             scene = _scene(scenario, state, accel, obs, predictor, n, dt)
             t0 = time.perf_counter()
             plan_pos, ok, cold, failsafe = policy(scene)

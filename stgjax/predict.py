@@ -9,6 +9,8 @@ functions of arrays (jit-able, vmap-able); ``horizon`` and ``dt`` are static.
 - ``constant_velocity``: the usual baseline; ignores ``accel``.
 - ``constant_acceleration``: the measured acceleration held, never driving
   backwards (a braking actor stops and stays).
+- ``held_acceleration(hold)``: the measured acceleration for ``hold`` seconds,
+  then the speed reached (the closed loop's default, ``hold`` = 2 s).
 - ``braking``: the worst case for a follower, every actor brakes at
   ``a_brake`` from now to a stop (the future behind the RSS safe distance of
   ``stgjax.safety``: a plan outside that distance can still stop behind it).
@@ -64,6 +66,25 @@ def constant_acceleration(
 ) -> jax.Array:
     """Every actor holds its measured acceleration; a braking actor stops and stays."""
     return _along(sd, _stop_at_zero(sd, speed, accel, _times(horizon, dt)))
+
+
+def held_acceleration(hold: float = 2.0) -> Predictor:
+    """Every actor holds its measured acceleration for ``hold`` seconds, then its
+    speed (a braking actor that stops before stays stopped): a measured
+    acceleration says little about the far end of a 5 s horizon."""
+
+    def predict(sd, speed, accel, horizon, dt):
+        t = _times(horizon, dt)
+        speed = jnp.maximum(jnp.asarray(speed, jnp.float32), 0.0)
+        accel = jnp.asarray(accel, jnp.float32)
+        s_held = _stop_at_zero(sd, speed, accel, jnp.minimum(t, hold))  # (N+1, n)
+        braking = accel < 0
+        t_stop = jnp.where(braking, speed / jnp.where(braking, -accel, 1.0), jnp.inf)
+        v_held = jnp.maximum(speed + accel * jnp.minimum(hold, t_stop), 0.0)
+        return _along(sd, s_held + v_held[None] * jnp.maximum(t - hold, 0.0))
+
+    predict.__name__ = f"held_acceleration_{hold:g}"
+    return predict
 
 
 def braking(a_brake: float = 8.0) -> Predictor:

@@ -207,3 +207,15 @@ def test_a_lane_change_into_a_leads_safe_distance_is_infeasible():
     assert bad.size and 16 <= bad[0] + 1 <= 18
     m = stgjax.evaluate(move, sc, cfg)
     assert not bool(m.keeps_distance) and not bool(m.feasible)
+
+
+def test_held_acceleration_by_hand():
+    sd = jnp.array([[0.0, 0.0], [0.0, 3.2]])
+    speed, accel = jnp.array([10.0, 20.0]), jnp.array([-2.0, 1.0])
+    p = predict.held_acceleration(2.0)(sd, speed, accel, 50, 0.1)
+    # 10 m/s at -2 for 2 s: 16 m, then 6 m/s for 3 s: 18 m; 20 m/s at +1 for 2 s:
+    # 42 m, then 22 m/s for 3 s: 66 m
+    np.testing.assert_allclose(p[-1, :, 0], [34.0, 108.0], rtol=1e-6)
+    # an actor that stops within the hold stays stopped: 10 m/s at -8 stops in 6.25 m
+    stop = predict.held_acceleration(2.0)(sd[:1], speed[:1], jnp.array([-8.0]), 50, 0.1)
+    np.testing.assert_allclose(stop[-1, 0, 0], 6.25, rtol=1e-6)
