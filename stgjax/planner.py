@@ -561,7 +561,7 @@ def _warm_start_shapes(static: PlannerConfig, layout: tuple, scene: Scenario) ->
     """The (params, opt_state) shapes ``init`` makes, once per config and padding."""
     if (static, layout) not in _WARM_START_SHAPES:
         _WARM_START_SHAPES[static, layout] = jax.eval_shape(
-            lambda k: _init(scene, static, k), jax.random.key(0)
+            lambda sc, k: _init(sc, static, k), scene, jax.random.key(0)
         )
     return _WARM_START_SHAPES[static, layout]
 

@@ -317,3 +317,6 @@ def test_replan_names_a_warm_start_that_does_not_fit():
     # weights do not depend on the padding: a scenario with more slots accepts them
     more = stgjax.make_scenario([0.0, 0.0, 15.0, 0.0], max_actors=32)
     assert stgjax.replan(more, SMALL.replace(iters=2), params, opt_state).positions.shape == (51, 2)
+    # a scenario of host numpy arrays (as the bench keeps them) is checked the same way
+    host = jax.tree.map(np.asarray, sc)
+    assert stgjax.replan(host, SMALL.replace(iters=2), params, opt_state).positions.shape == (51, 2)
