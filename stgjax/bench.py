@@ -298,8 +298,13 @@ def _per_density(batches, per_all) -> tuple[dict, dict, list]:
             p: summarize({m: per_all[p][m][sl] for m in (*SCORES, "feasible")}) for p in PLANNERS
         }
         # the paper's objective, scenario by scenario: how often STG's plan is the cheaper
-        results[density]["STG"]["u_total_below_mfp"] = float(
-            np.mean(per_all["STG"]["u_total"][sl] < per_all["MFP"]["u_total"][sl])
+        below = per_all["STG"]["u_total"][sl] < per_all["MFP"]["u_total"][sl]
+        results[density]["STG"]["u_total_below_mfp"] = float(np.mean(below))
+        # where both planners found a feasible plan (MFP's fallback when it found
+        # none is its cheapest infeasible candidate, not a plan)
+        both = per_all["STG"]["feasible"][sl] & per_all["MFP"]["feasible"][sl]
+        results[density]["STG"]["u_total_below_mfp_both_feasible"] = (
+            float(np.mean(below[both])) if both.any() else None
         )
         for i in np.flatnonzero(~per_all["STG"]["feasible"][sl]):
             j = start + i
@@ -456,6 +461,11 @@ def markdown(report: dict) -> str:
         "STG's U_total below MFP's (scenario by scenario): "
         + ", ".join(
             f"{d} {r['STG']['u_total_below_mfp']:.0%}" for d, r in report["results"].items()
+        )
+        + "; where both found a feasible plan: "
+        + ", ".join(
+            f"{d} {r['STG']['u_total_below_mfp_both_feasible'] or 0:.0%}"
+            for d, r in report["results"].items()
         )
         + f". Optimiser steps used per plan: mean {t['stg_steps_mean']:.1f}, "
         f"max {t['stg_steps_max']} (early stop; restarts included).",

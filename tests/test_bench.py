@@ -97,6 +97,12 @@ def test_summary_is_recomputed_from_per_scenario_metrics(quick):
                 x = np.asarray(m[name])[ok]
                 want = float(np.median(x)) if x.size else None
                 assert got[f"{name}_median"] == (pytest.approx(want) if want is not None else None)
+        # the win rate over MFP where both found a feasible plan, recomputed
+        stg, mfp = per["STG"], per["MFP"]
+        both = np.asarray(stg["feasible"], bool) & np.asarray(mfp["feasible"], bool)
+        below = np.asarray(stg["u_total"]) < np.asarray(mfp["u_total"])
+        want = float(below[both].mean()) if both.any() else None
+        assert report["results"][density]["STG"]["u_total_below_mfp_both_feasible"] == want
 
 
 def test_summarize_by_hand():
