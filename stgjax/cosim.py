@@ -5,15 +5,19 @@ recorded from (the same network, routes and seed, from ``scenario.meta``) up
 to the scenario's start, takes the ego out of SUMO's hands and, every
 ``execute`` steps, reads the actors around it (a context subscription),
 converts them to the scenario's Frenet frame, predicts their motion over the
-horizon (``constant_velocity`` by default), plans, and moves the ego along the
+horizon (``DEFAULT_PREDICTOR``: the acceleration of the last 0.5 s held for
+2 s), plans, passes the plan through the fail-safe (``control.safeguard``:
+an infeasible plan is never executed), and moves the ego along the
 first ``execute`` steps of the plan with ``vehicle.moveToXY`` (position and
 heading; ``keepRoute=2`` lets the ego stand anywhere, so a plan's sublane
 position is kept exactly) and ``vehicle.setSpeed`` (what SUMO's drivers see as
 its speed). The other drivers are SUMO's SL2015 / Krauss models: they see the
 ego and react to it.
 
-Planners: ``"STG"`` (warm replans from the previous weights, a plan from
-scratch when a warm one is infeasible, as ``closed_loop.drive``), ``"MFP"``
+Scripted actor events (``Event``: a lead that brakes, a car that cuts in)
+make stress runs. Planners: ``"STG"`` (warm replans from the previous
+weights, a plan from scratch when a warm one is infeasible, as
+``closed_loop.drive``), ``"MFP"``
 (replanned the same way), ``"SL2015"`` (SUMO drives its own ego: the
 reference), or any function ``Scenario -> (N+1, 2)`` positions.
 

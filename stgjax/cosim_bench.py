@@ -389,7 +389,7 @@ def benchmark(args: argparse.Namespace) -> dict:
         f"{args.duration:g} s, replanning every {args.execute} steps "
         f"({args.replan_iters} warm STG steps); {args.workers} worker processes; wall "
         f"{wall:.0f} s. Medians per run; collisions are counted over the runs. Actors "
-        "are predicted with their measured acceleration along the path; \"inside a lead's "
+        "are predicted with their acceleration over the last 0.5 s held for 2 s; \"inside a lead's "
         "safe distance\" is stgjax.safety's RSS distance."
     )
     if args.stress:
