@@ -171,3 +171,16 @@ def test_a_scripted_event_makes_a_real_sumo_lead_brake(batch):
     # avoidability by hand: braking at 8 m/s^2 from then stops the ego behind the lead
     need = rec["v_ego"] ** 2 / 16 - v0**2 / 16
     assert rec["avoidable"] == (rec["gap"] > need)
+
+
+@pytest.mark.slow
+def test_a_run_shorter_than_a_step_and_a_bad_predictor_are_named(batch):
+    one = stgjax.index(batch, 0)
+    with pytest.raises(ValueError, match="shorter than one step"):
+        cosim.run(one, "MFP", CFG, cosim.CosimConfig(duration=0.04))
+
+    def flat(sd, speed, accel, horizon, dt):  # (n, 2): no time axis
+        return sd
+
+    with pytest.raises(ValueError, match="predictor flat returned shape"):
+        cosim.run(one, "MFP", CFG, cosim.CosimConfig(duration=0.5), predictor=flat)
