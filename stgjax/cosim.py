@@ -278,14 +278,7 @@ class _Events:
         self.braking: dict[str, tuple[float, float]] = {}  # actor -> (decel, final speed)
 
     def _path_actors(self, obs: _Observation) -> tuple[np.ndarray, np.ndarray]:
-        lead, gap = safety.leads(
-            jnp.asarray(obs.ego_sd, jnp.float32),
-            jnp.asarray(self.ego_size, jnp.float32),
-            jnp.asarray(obs.sd, jnp.float32),
-            jnp.asarray(obs.size, jnp.float32),
-            jnp.ones(len(obs.ids), bool),
-        )
-        return np.asarray(lead), np.asarray(gap, np.float64)
+        return _lead_gaps(obs.ego_sd, self.ego_size, obs.sd, obs.size)
 
     def _engage(self, rec: dict, i: int, gap: float, obs: _Observation, step: int) -> None:
         v_e, v_a = obs.ego_speed, float(obs.along[i])
