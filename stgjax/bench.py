@@ -26,7 +26,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from stgjax import atomic
+from stgjax import atomic, stats
 
 PAPER = {  # Table II: median discomfort [m/s^3], risk, distance [m]; success rate
     "low": {
@@ -154,13 +154,17 @@ class BenchConfig:
     out: str = "results"
     cache: str | None = None
     figures: bool = True
+    keys: tuple[int, ...] | None = (
+        None  # planner PRNG keys (None: the seed); the first is Table II's
+    )
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> BenchConfig:
-        names = {f.name for f in dataclasses.fields(cls)} - {"figures", "densities"}
+        names = {f.name for f in dataclasses.fields(cls)} - {"figures", "densities", "keys"}
         return cls(
             **{k: getattr(args, k) for k in names},
             densities=tuple(args.densities),
+            keys=tuple(args.keys) if args.keys else None,
             figures=not args.no_figures,
         )
 
@@ -207,9 +211,10 @@ def _load(bc: BenchConfig, clock: _Clock):
     return batches, all_sc
 
 
-def _plan_stg(all_sc, cfg, key, devices, clock: _Clock) -> tuple[Any, dict]:
+def _plan_stg(all_sc, cfg, key, devices, clock: _Clock) -> tuple[Any, dict, Any]:
     """STG over the whole batch in one jit-compiled call, compile timed apart
-    (AOT); under jax.distributed split over every process's devices."""
+    (AOT); under jax.distributed split over every process's devices. Also
+    returns ``again(key) -> Plan``, the same compiled planner with another key."""
     from stgjax import parallel
 
     distributed = jax.process_count() > 1
@@ -248,7 +253,14 @@ def _plan_stg(all_sc, cfg, key, devices, clock: _Clock) -> tuple[Any, dict]:
         "stg_steps_mean": float(np.mean(np.asarray(plans.steps))),
         "stg_steps_max": int(np.max(np.asarray(plans.steps))),
     }
-    return plans, dict(timing, devices=n_dev)
+
+    def again(other: jax.Array) -> Any:
+        _, args, done = parallel.prepare(
+            all_sc, cfg, other, None if distributed else len(devices), "map"
+        )
+        return jax.block_until_ready(done(compiled(*args)))
+
+    return plans, dict(timing, devices=n_dev), again
 
 
 def _latency(all_sc, cfg, key, replan_iters: int) -> dict:
@@ -378,8 +390,9 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
     batches, all_sc = _load(bc, clock)
     n = all_sc.ego.shape[0]
     clock.done("scenarios", f"STG: compiling the planner for {n} scenarios")
-    key = jax.random.key(bc.seed)
-    plans, timing = _plan_stg(all_sc, cfg, key, devices, clock)
+    keys = bc.keys or (bc.seed,)
+    key = jax.random.key(keys[0])
+    plans, timing, again = _plan_stg(all_sc, cfg, key, devices, clock)
     n_dev = timing.pop("devices")
     clock.done("stg_batch", "STG: batch-1 and warm-replan latency")
     timing.update(_latency(all_sc, cfg, key, bc.replan_iters))
@@ -394,7 +407,15 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
     }
     per_all["MFP"]["feasible"] &= np.asarray(mfp_plans.found)
     results, per_scenario, failures = _per_density(batches, per_all)
-    clock.done("metrics", f"drawing the figures into {bc.out}" if bc.figures else None)
+    statistics = stats.report(per_scenario, SCORES, ("MFP", "SL2015"))
+    spread = None
+    if len(keys) > 1:
+        clock.done("metrics", f"STG: planning again with keys {', '.join(map(str, keys[1:]))}")
+        spread = _key_spread(batches, all_sc, cfg, per_all, again, keys)
+    clock.done(
+        "keys" if spread else "metrics",
+        f"drawing the figures into {bc.out}" if bc.figures else None,
+    )
     if bc.figures and jax.process_index() == 0:
         _figures(Path(bc.out), batches, all_sc, plans, mfp_plans, per_scenario, failures)
     clock.done("figures")
@@ -414,17 +435,36 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
             "n_per_density": bc.n_per_density,
             "densities": list(bc.densities),
             "seed": bc.seed,
+            "keys": list(keys),
             "iters": cfg.optimiser.iters,
             "virtual_nodes": cfg.virtual_nodes,
             "replan_iters": bc.replan_iters,
             "planner": _asdict(cfg),
         },
         "results": results,
+        "statistics": statistics,
+        "key_spread": spread,
         "timing": dict(timing, phases_s=clock.phases),
         "paper": PAPER,
         "stg_failures": failures,
         "per_scenario": per_scenario,
     }
+
+
+def _key_spread(batches, all_sc, cfg, per_all, again, keys) -> dict:
+    """``stats.key_spread`` per density: STG planned with every key."""
+    u, ok = [per_all["STG"]["u_total"]], [per_all["STG"]["feasible"]]
+    for k in keys[1:]:
+        m = _metrics_table(again(jax.random.key(k)).positions, all_sc, cfg)
+        u.append(m["u_total"])
+        ok.append(m["feasible"])
+    u, ok = np.stack(u), np.stack(ok)
+    out, start = {}, 0
+    for density, b in batches.items():
+        sl = slice(start, start + b.ego.shape[0])
+        out[density] = stats.key_spread(u[:, sl], ok[:, sl], per_all["MFP"]["u_total"][sl])
+        start = sl.stop
+    return out
 
 
 def _asdict(cfg) -> dict:
@@ -470,6 +510,26 @@ def markdown(report: dict) -> str:
         + f". Optimiser steps used per plan: mean {t['stg_steps_mean']:.1f}, "
         f"max {t['stg_steps_max']} (early stop; restarts included).",
         "",
+        "## Statistics",
+        "",
+        "Per density, on the scenarios where both planners' plans are feasible: medians with "
+        f"{stats.LEVEL:.0%} percentile-bootstrap intervals ({stats.RESAMPLES} resamples), the "
+        "median of the paired differences, the Wilcoxon signed-rank p-value and the share of "
+        "scenarios where STG's score is the lower (Wilson interval). Lower is better for "
+        "discomfort, risk and U_total; higher for distance.",
+        "",
+        stats.markdown(report["statistics"]),
+        "",
+        *(
+            [
+                "## Key spread",
+                "",
+                stats.spread_markdown(report["config"]["keys"], report["key_spread"]),
+                "",
+            ]
+            if report.get("key_spread")
+            else []
+        ),
         "## Timing",
         "",
         f"- STG compile: {t['compile_s']:.1f} s"
@@ -506,6 +566,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         "--iters", type=int, default=None, help="optimiser steps K (None: PlannerConfig's 30)"
     )
     parser.add_argument("--seed", type=int, default=0, help="scenario and planner seed")
+    parser.add_argument(
+        "--keys", default=None,
+        help="comma list of planner PRNG keys: STG is planned with each and the report gives "
+        "the spread per scenario (the first key's plans make Table II; default: the seed)",
+    )  # fmt: skip
     parser.add_argument("--densities", default="low,medium,high", help="comma list")
     parser.add_argument(
         "--virtual-nodes", choices=("kinematic", "paper"), default="kinematic",
@@ -549,6 +614,15 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
             parser.error(f"--densities: unknown density {d!r}; use {', '.join(DENSITIES)}")
     if not 0 <= args.seed < 2**32:
         parser.error(f"--seed {args.seed}: must be in [0, 2**32) (the planner's key is 32 bits)")
+    if args.keys is not None:
+        try:
+            args.keys = [int(k) for k in args.keys.split(",") if k.strip()]
+        except ValueError:
+            parser.error(f"--keys {args.keys!r}: give integers separated by commas, e.g. 0,1,2")
+        if not args.keys:
+            parser.error("--keys: give at least one key, e.g. 0,1,2")
+        if not all(0 <= k < 2**32 for k in args.keys) or len(set(args.keys)) < len(args.keys):
+            parser.error(f"--keys {args.keys}: distinct integers in [0, 2**32)")
     if args.n_per_density <= 0:
         parser.error("--n-per-density must be positive")
     if args.iters is not None and args.iters <= 0:

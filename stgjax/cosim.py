@@ -219,6 +219,16 @@ def _frenet_fns():
     return to_frenet, to_xy, heading
 
 
+def _bucketed(fn, x: np.ndarray, path) -> np.ndarray:
+    """``fn(x, path)`` of a jitted map over the rows of ``x`` (n, ...), with n
+    padded to a power of two (at least 8): the number of actors around the
+    ego changes step by step, and each new count would compile anew."""
+    n = x.shape[0]
+    m = max(8, 1 << (n - 1).bit_length())
+    padded = np.concatenate([x, np.repeat(x[:1], m - n, axis=0)])
+    return np.asarray(fn(jnp.asarray(padded, jnp.float32), path), np.float64)[:n]
+
+
 @functools.lru_cache(maxsize=1)
 def _feasible_jit():
     from stgjax.metrics import is_feasible
@@ -254,8 +264,8 @@ def _observe(ego_id: str, path) -> _Observation:
             ego_sd, float(ego["speed"][0]), ids, np.zeros((0, 2)), empty, empty, np.zeros((0, 2))
         )
     a = _centres(around, ids)
-    sd = np.asarray(to_frenet(jnp.asarray(a["centre"], jnp.float32), path), np.float64)
-    cos = np.cos(a["heading"] - np.asarray(heading_at(jnp.asarray(sd[:, 0], jnp.float32), path)))
+    sd = _bucketed(to_frenet, a["centre"], path)
+    cos = np.cos(a["heading"] - _bucketed(heading_at, sd[:, 0], path))
     return _Observation(
         ego_sd, float(ego["speed"][0]), ids, sd, a["speed"] * cos, a["accel"] * cos, a["size"]
     )

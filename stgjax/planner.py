@@ -93,12 +93,28 @@ def _check_scenario(scenario: Scenario, cfg: PlannerConfig, batched: bool) -> No
             )
 
 
+def actor_order(scenario: Scenario) -> jax.Array:
+    """(A,) int32, the canonical order of the actor slots: actors present at
+    some step first, by the step they appear, then by (s, d) there; empty
+    slots last. Sorting by it makes a plan independent of how the slots were
+    filled (float32 sums over actors then run in one order)."""
+    valid = scenario.actor_valid
+    first = jnp.argmax(valid, axis=0)
+    where = scenario.actors[first, jnp.arange(scenario.max_actors)]
+    return jnp.lexsort((where[:, 1], where[:, 0], first, ~valid.any(axis=0)))
+
+
 def _shift(scenario: Scenario) -> tuple[Scenario, jax.Array]:
-    """Moves the origin of s to the ego (paper §II-B); float32 keeps precision."""
+    """The planner's frame: the origin of s at the ego (paper §II-B; float32
+    keeps precision) and the actor slots in ``actor_order``."""
     s0 = scenario.ego[0]
+    order = actor_order(scenario)
     shifted = scenario.replace(
         ego=scenario.ego.at[0].set(0.0),
-        actors=scenario.actors.at[..., 0].add(-s0),
+        actors=scenario.actors[:, order].at[..., 0].add(-s0),
+        actor_speed=scenario.actor_speed[:, order],
+        actor_valid=scenario.actor_valid[:, order],
+        actor_size=scenario.actor_size[order],
         sl2015=scenario.sl2015.at[:, 0].add(-s0),
     )
     return shifted, s0
@@ -366,7 +382,7 @@ def _optimise(
         velocities=vel,
         accelerations=acc,
         jerk=jerk,
-        attention=best.attention,
+        attention=best.attention[:, jnp.argsort(actor_order(scenario))],  # back to the slots
         loss=best.u_total,
         objective=best.loss,
         loss_history=history,

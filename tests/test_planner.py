@@ -127,12 +127,13 @@ def test_slot_order_and_empty_slots_change_nothing():
     np.testing.assert_allclose(loss_p, loss, rtol=1e-4)
     for a, b in zip(jax.tree.leaves(grads_p), jax.tree.leaves(grads), strict=True):
         np.testing.assert_allclose(a, b, atol=1e-2 * float(jnp.max(jnp.abs(b))))
-    # Adam's normalised steps turn those roundings into other iterates after a
-    # step or two (a gradient entry near zero changes sign: a full step of the
-    # learning rate), so the plans share their first two iterates and not the
-    # rest; both stay feasible
+    # Adam's normalised steps would turn those roundings into other iterates
+    # after a step or two; the planner sorts the slots (planner.actor_order)
+    # before it sums over them, so a permuted scene is planned as the same
+    # problem: the same plan to 1e-6 m, attention permuted with the slots
     again = stgjax.plan(permuted, SMALL)
-    np.testing.assert_allclose(again.loss_history[:2], base.loss_history[:2], rtol=1e-3)
+    np.testing.assert_allclose(again.positions, base.positions, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(again.attention, base.attention[:, perm], rtol=0, atol=1e-6)
     assert bool(again.feasible) and bool(base.feasible)
     # garbage in the empty slots changes nothing
     junk = ~sc.actor_valid

@@ -181,12 +181,13 @@ def test_cli_inspect_and_generate(cache):
     )
     assert "medium" in out.stdout and str(cache) in out.stdout
     bad = subprocess.run(
-        cmd + ["generate", "--density", "rush", "--cache", str(cache)],
+        cmd + ["generate", "--densities", "rush", "--cache", str(cache)],
         capture_output=True,
         text=True,
         env=env,
     )
-    assert bad.returncode != 0 and "density" in bad.stderr
+    assert bad.returncode != 0
+    assert "--densities" in bad.stderr and "rush" in bad.stderr
 
 
 @pytest.mark.parametrize(

@@ -1,0 +1,149 @@
+"""What the bench's per-scenario scores support: bootstrap intervals of
+medians and of paired differences, Wilcoxon signed-rank tests and win rates
+with Wilson intervals (host-side numpy and scipy)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import stats as _scipy
+
+LEVEL = 0.95
+RESAMPLES = 10_000
+
+
+def median_ci(
+    x: np.ndarray, *, resamples: int = RESAMPLES, level: float = LEVEL, seed: int = 0
+) -> tuple[float, float, float] | None:
+    """(median, low, high): the percentile bootstrap interval of the median of
+    ``x`` (n,), ``resamples`` resamples; None for an empty sample."""
+    x = np.asarray(x, float)
+    if x.size == 0:
+        return None
+    rng = np.random.default_rng(seed)
+    boot = np.median(x[rng.integers(0, x.size, (resamples, x.size))], axis=1)
+    alpha = (1.0 - level) / 2
+    low, high = np.quantile(boot, [alpha, 1.0 - alpha])
+    return float(np.median(x)), float(low), float(high)
+
+
+def wilson(k: int, n: int, level: float = LEVEL) -> tuple[float, float]:
+    """The Wilson score interval of a proportion k / n (Wilson 1927)."""
+    if n == 0:
+        return float("nan"), float("nan")
+    z = float(_scipy.norm.ppf(0.5 + level / 2))
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return float(centre - half), float(centre + half)
+
+
+def paired(a: np.ndarray, b: np.ndarray, *, seed: int = 0) -> dict:
+    """Scenario-by-scenario comparison of scores ``a`` and ``b`` (n,) of two
+    planners on the same scenarios (lower is better for the win rate).
+
+    Returns: n; ``diff``, the median of a - b with its bootstrap interval;
+    ``p``, the two-sided Wilcoxon signed-rank p-value of a - b (None when
+    every difference is 0); ``win``, the share of a < b with its Wilson
+    interval.
+    """
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    d = a - b
+    n = int(d.size)
+    out: dict = dict(n=n, diff=median_ci(d, seed=seed), p=None, win=None)
+    if n == 0:
+        return out
+    if np.any(d != 0):
+        out["p"] = float(_scipy.wilcoxon(d).pvalue)
+    k = int(np.sum(a < b))
+    out["win"] = (k / n, *wilson(k, n))
+    return out
+
+
+def _span(ci: tuple | None, digits: int = 2) -> str:
+    if ci is None:
+        return "-"
+    return f"{ci[0]:.{digits}f} [{ci[1]:.{digits}f}, {ci[2]:.{digits}f}]"
+
+
+def report(per_scenario: dict, scores: tuple[str, ...], rivals: tuple[str, ...]) -> dict:
+    """Per density and score: STG's and each rival's median with its interval,
+    and the paired STG - rival comparison, on the scenarios where both
+    planners' plans are feasible. ``per_scenario[density][planner][score]``
+    as in the bench report."""
+    out: dict = {}
+    for density, per in per_scenario.items():
+        stg = per["STG"]
+        ok = np.asarray(stg["feasible"], bool)
+        rows = {}
+        for rival in rivals:
+            both = ok & np.asarray(per[rival]["feasible"], bool)
+            rows[rival] = {
+                s: dict(
+                    stg=median_ci(np.asarray(stg[s], float)[both]),
+                    rival=median_ci(np.asarray(per[rival][s], float)[both]),
+                    **paired(
+                        np.asarray(stg[s], float)[both], np.asarray(per[rival][s], float)[both]
+                    ),
+                )
+                for s in scores
+            }
+        out[density] = rows
+    return out
+
+
+def markdown(report_: dict) -> str:
+    """The statistics table: medians with 95% bootstrap intervals, the median
+    paired difference with its interval, Wilcoxon p and STG's win rate (lower
+    score) with its Wilson interval."""
+    lines = [
+        "| density | vs | score | n | STG median [95% CI] | rival median [95% CI] "
+        "| STG - rival [95% CI] | Wilcoxon p | STG lower [95% CI] |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for density, rows in report_.items():
+        for rival, scores in rows.items():
+            for s, r in scores.items():
+                p = "-" if r["p"] is None else f"{r['p']:.2g}"
+                win = "-" if r["win"] is None else (
+                    f"{r['win'][0]:.0%} [{r['win'][1]:.0%}, {r['win'][2]:.0%}]"
+                )  # fmt: skip
+                lines.append(
+                    f"| {density} | {rival} | {s} | {r['n']} | {_span(r['stg'])} "
+                    f"| {_span(r['rival'])} | {_span(r['diff'])} | {p} | {win} |"
+                )
+    return "\n".join(lines)
+
+
+def key_spread(u_total: np.ndarray, feasible: np.ndarray, mfp_u_total: np.ndarray) -> dict:
+    """How much STG's plans depend on the PRNG key, over one density.
+
+    Args:
+      u_total: (K, n) STG's U_total with each of K keys; feasible: (K, n) bool.
+      mfp_u_total: (n,) MFP's U_total on the same scenarios.
+
+    Returns: ``spread``, the median over scenarios of max - min U_total
+    across keys (with its bootstrap interval); per key, the median U_total
+    of the feasible plans and the share of scenarios below MFP's.
+    """
+    u = np.asarray(u_total, float)
+    ok = np.asarray(feasible, bool)
+    mfp = np.asarray(mfp_u_total, float)
+    return dict(
+        spread=median_ci(u.max(0) - u.min(0)),
+        median=[float(np.median(x[f])) if f.any() else None for x, f in zip(u, ok, strict=True)],
+        below_mfp=[float(np.mean(x < mfp)) for x in u],
+    )
+
+
+def spread_markdown(keys: list[int], per_density: dict) -> str:
+    """The key-spread table of ``key_spread`` results per density."""
+    lines = [
+        "| density | median spread of U_total over keys [95% CI] | median U_total per key "
+        "| U_total below MFP per key |",
+        "|---|---|---|---|",
+    ]
+    for density, r in per_density.items():
+        med = ", ".join("-" if m is None else f"{m:.1f}" for m in r["median"])
+        below = ", ".join(f"{b:.0%}" for b in r["below_mfp"])
+        lines.append(f"| {density} | {_span(r['spread'])} | {med} | {below} |")
+    return f"Keys {', '.join(map(str, keys))}.\n\n" + "\n".join(lines)
