@@ -171,13 +171,16 @@ def constraints_at(
     *,
     ego_speed: jax.Array,
     rule: safety.Rule = "rss",
+    slack: jax.Array | float = 0.0,
 ) -> Constraints:
     """Routine 1 for the ego at ``ego_sd`` among the actors of one step.
 
     Args:
       ego_sd: (2,) [m]; actors_sd: (A, 2) [m]; actor_speed: (A,) [m/s];
       actor_valid: (A,) bool; scenario: supplies sizes, limits, task;
-      ego_speed: () the ego's s_dot [m/s]; rule: ``PlannerConfig.safety``.
+      ego_speed: () the ego's s_dot [m/s]; rule: ``PlannerConfig.safety``;
+      slack: added to both gaps [m] (the feasibility test's tolerance at the
+        edge of a safe distance, ``metrics.kinematic_violations``).
     """
     s_lead, v_lead, s_rear, v_rear = lead_and_rear(
         ego_sd,
@@ -188,5 +191,12 @@ def constraints_at(
         scenario.actor_size,
     )
     return routine1(
-        s_lead, s_rear, v_lead, v_rear, scenario.limits, scenario.task, v_ego=ego_speed, rule=rule
+        s_lead + slack,
+        s_rear + slack,
+        v_lead,
+        v_rear,
+        scenario.limits,
+        scenario.task,
+        v_ego=ego_speed,
+        rule=rule,
     )

@@ -16,6 +16,7 @@ import argparse
 import dataclasses
 import datetime
 import json
+import math
 import os
 import platform
 import sys
@@ -24,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from stgjax import atomic, stats
@@ -176,21 +178,37 @@ class BenchConfig:
 
 
 class _Clock:
-    """Phase timings, and the phase announcements with the elapsed time."""
+    """Phase timings, and the phase announcements with the elapsed time and
+    what the phase took in the last run written to the same folder
+    (``previous``, phase -> s)."""
 
-    def __init__(self):
+    def __init__(self, previous: dict[str, float] | None = None):
         self.start = self.tick = time.perf_counter()
         self.phases: dict[str, float] = {}
+        self.previous = previous or {}
 
     def say(self, text: str) -> None:
         if jax.process_index() == 0:
             print(f"[{time.perf_counter() - self.start:6.1f} s] {text}", flush=True)
 
-    def done(self, name: str, then: str | None = None) -> None:
+    def done(self, name: str, then: str | None = None, upcoming: str | None = None) -> None:
+        """Ends phase ``name``; announces ``then``, the ``upcoming`` phase."""
         now = time.perf_counter()
         self.phases[name], self.tick = now - self.tick, now
         if then:
-            self.say(then)
+            last = self.previous.get(upcoming)
+            self.say(then + (f" (the last run here took {last:.0f} s)" if last else ""))
+
+
+def _previous_phases(out: Path, n: int) -> dict[str, float]:
+    """The phase times of the last report in ``out`` of a run of as many
+    scenarios (nothing when there is none)."""
+    try:
+        report = json.loads((out / "bench.json").read_text())
+        same = sum(r["STG"]["n"] for r in report["results"].values()) == n
+        return dict(report["timing"]["phases_s"]) if same else {}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
 
 
 def _load(bc: BenchConfig, clock: _Clock):
@@ -211,18 +229,37 @@ def _load(bc: BenchConfig, clock: _Clock):
     return batches, all_sc
 
 
+CHUNK = 25  # scenarios per device per call: one step of the progress bar
+
+
+def _chunks(n: int, n_dev: int) -> tuple[int, list[slice]]:
+    """(size, slices): n scenarios in calls of one size, a multiple of the
+    devices, about ``CHUNK`` per device; the last call is padded to it."""
+    calls = math.ceil(n / (CHUNK * n_dev))
+    size = math.ceil(math.ceil(n / calls) / n_dev) * n_dev
+    return size, [slice(i, min(i + size, n)) for i in range(0, n, size)]
+
+
 def _plan_stg(all_sc, cfg, key, devices, clock: _Clock) -> tuple[Any, dict, Any]:
-    """STG over the whole batch in one jit-compiled call, compile timed apart
-    (AOT); under jax.distributed split over every process's devices. Also
-    returns ``again(key) -> Plan``, the same compiled planner with another key."""
+    """STG over the batch in calls of one jit-compiled function (``_chunks``:
+    a progress bar with an ETA between calls), compile timed apart (AOT);
+    under jax.distributed split over every process's devices. Also returns
+    ``again(key) -> Plan``, the same compiled planner with another key."""
+    from tqdm.auto import tqdm
+
     from stgjax import parallel
 
     distributed = jax.process_count() > 1
     n = all_sc.ego.shape[0]
-    fn, fn_args, finish = parallel.prepare(
-        all_sc, cfg, key, None if distributed else len(devices), "map"
-    )
-    n_dev = len(fn_args[0].ego.sharding.device_set) if distributed else min(len(devices), n)
+    n_dev = jax.device_count() if distributed else min(len(devices), n)
+    size, pieces = _chunks(n, n_dev)
+
+    def call(sl: slice, k: jax.Array) -> tuple[Any, tuple, Any]:
+        part = jax.tree.map(lambda x: x[sl], all_sc)
+        part = parallel._pad(part, sl.stop - sl.start, size)  # the last call: padded
+        return parallel.prepare(part, cfg, k, None if distributed else len(devices), "map")
+
+    fn, fn_args, _ = call(pieces[0], key)
     hits = []
 
     def count_hits(event: str, **_: Any) -> None:
@@ -237,11 +274,25 @@ def _plan_stg(all_sc, cfg, key, devices, clock: _Clock) -> tuple[Any, dict, Any]
     finally:
         jax.monitoring.unregister_event_listener(count_hits)
     clock.say(
-        f"STG: planning {n} scenarios (compiled in {compile_s:.1f} s"
-        + (", from the compilation cache)" if hits else ")")
+        f"STG: planning {n} scenarios in {len(pieces)} calls of {size} (compiled in "
+        f"{compile_s:.1f} s" + (", from the compilation cache)" if hits else ")")
     )
+
+    def plan_all(k: jax.Array) -> Any:
+        out = []
+        with tqdm(
+            total=n, unit="plan", desc="STG", disable=jax.process_index() != 0 or len(pieces) < 2
+        ) as bar:
+            for sl in pieces:
+                _, args, finish = call(sl, k)
+                m = sl.stop - sl.start
+                done = jax.block_until_ready(finish(compiled(*args)))
+                out.append(jax.tree.map(lambda y, m=m: y[:m], done))
+                bar.update(m)
+        return jax.tree.map(lambda *x: jnp.concatenate(x), *out)
+
     t0 = time.perf_counter()
-    plans = jax.block_until_ready(finish(compiled(*fn_args)))
+    plans = plan_all(key)
     wall = time.perf_counter() - t0
     timing = {
         "compile_s": compile_s,
@@ -253,14 +304,7 @@ def _plan_stg(all_sc, cfg, key, devices, clock: _Clock) -> tuple[Any, dict, Any]
         "stg_steps_mean": float(np.mean(np.asarray(plans.steps))),
         "stg_steps_max": int(np.max(np.asarray(plans.steps))),
     }
-
-    def again(other: jax.Array) -> Any:
-        _, args, done = parallel.prepare(
-            all_sc, cfg, other, None if distributed else len(devices), "map"
-        )
-        return jax.block_until_ready(done(compiled(*args)))
-
-    return plans, dict(timing, devices=n_dev), again
+    return plans, dict(timing, devices=n_dev), plan_all
 
 
 def _latency(all_sc, cfg, key, replan_iters: int) -> dict:
@@ -389,17 +433,25 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
     clock = _Clock()
     batches, all_sc = _load(bc, clock)
     n = all_sc.ego.shape[0]
-    clock.done("scenarios", f"STG: compiling the planner for {n} scenarios")
+    clock.previous = _previous_phases(Path(bc.out), n)
+    clock.done(
+        "scenarios",
+        f"STG: compiling the planner for {n} scenarios (a first compile takes minutes on a "
+        "CPU; JAX's compilation cache keeps it for later runs)",
+        "stg_batch",
+    )
     keys = bc.keys or (bc.seed,)
     key = jax.random.key(keys[0])
     plans, timing, again = _plan_stg(all_sc, cfg, key, devices, clock)
     n_dev = timing.pop("devices")
-    clock.done("stg_batch", "STG: batch-1 and warm-replan latency")
+    clock.done(
+        "stg_batch", "STG: batch-1 and warm-replan latency (two more compiles)", "stg_latency"
+    )
     timing.update(_latency(all_sc, cfg, key, bc.replan_iters))
-    clock.done("stg_latency", "MFP: planning every scenario")
+    clock.done("stg_latency", "MFP: planning every scenario", "mfp")
     mfp_plans, mfp_timing = _plan_mfp(all_sc, cfg)
     timing.update(mfp_timing)
-    clock.done("mfp", "scoring STG, MFP and SL2015")
+    clock.done("mfp", "scoring STG, MFP and SL2015", "metrics")
     per_all = {
         "STG": _metrics_table(plans.positions, all_sc, cfg),
         "MFP": _metrics_table(mfp_plans.positions, all_sc, cfg),
@@ -410,11 +462,14 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
     statistics = stats.report(per_scenario, SCORES, ("MFP", "SL2015"))
     spread = None
     if len(keys) > 1:
-        clock.done("metrics", f"STG: planning again with keys {', '.join(map(str, keys[1:]))}")
+        clock.done(
+            "metrics", f"STG: planning again with keys {', '.join(map(str, keys[1:]))}", "keys"
+        )
         spread = _key_spread(batches, all_sc, cfg, per_all, again, keys)
     clock.done(
         "keys" if spread else "metrics",
         f"drawing the figures into {bc.out}" if bc.figures else None,
+        "figures",
     )
     if bc.figures and jax.process_index() == 0:
         _figures(Path(bc.out), batches, all_sc, plans, mfp_plans, per_scenario, failures)

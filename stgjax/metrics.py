@@ -54,22 +54,37 @@ def collisions(positions: jax.Array, scenario: Scenario) -> jax.Array:
 
 
 def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> jax.Array:
-    """(N,) bool, step k -> k+1 breaks a speed, acceleration or road limit."""
+    """(N,) bool, step k -> k+1 breaks a speed, acceleration or road limit.
+
+    Routine 1's limits jump where a gap crosses a safe distance (inside it,
+    the lead's speed caps the window and braking may double), so within
+    ``tolerance.gap`` of that edge a step keeps the limits of either side:
+    float32 rounding of the positions (s measured from the ego or not) must
+    not decide feasibility.
+    """
     vel, acc, _ = kinematics(positions, scenario, cfg.dt)
     tol = cfg.tolerance
 
-    def step(pos, v, act, spd, val, v_next, a_next, pos_next):
-        c = behavior.constraints_at(pos, act, spd, val, scenario, ego_speed=v[0], rule=cfg.safety)
+    def bad(pos, v, act, spd, val, v_next, a_next, slack):
+        c = behavior.constraints_at(
+            pos, act, spd, val, scenario, ego_speed=v[0], rule=cfg.safety, slack=slack
+        )
         lo, hi = graph.longitudinal_window(v[0], c, scenario.task, cfg.dt)
         speed_bad = (v_next[0] < lo - tol.speed) | (v_next[0] > hi + tol.speed)
         long_bad = (a_next[0] > c.s_ddot_acc_max + tol.accel) | (
             a_next[0] < -c.s_ddot_dec_max - tol.accel
         )
         lat_bad = jnp.abs(a_next[1]) > c.d_ddot_max + tol.accel
+        return speed_bad | long_bad | lat_bad
+
+    def step(pos, v, act, spd, val, v_next, a_next, pos_next):
+        limits_bad = bad(pos, v, act, spd, val, v_next, a_next, 0.0) & bad(
+            pos, v, act, spd, val, v_next, a_next, tol.gap
+        )
         road_bad = (pos_next[1] < scenario.d_lower - tol.road) | (
             pos_next[1] > scenario.d_upper + tol.road
         )
-        return speed_bad | long_bad | lat_bad | road_bad
+        return limits_bad | road_bad
 
     return jax.vmap(step)(
         positions[:-1],

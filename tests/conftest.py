@@ -1,9 +1,20 @@
 """Shared scenario builders and a small planner config (one compile per session)."""
 
+import os
+import tempfile
+
+import jax
 import numpy as np
 import pytest
 
 import stgjax
+
+# pytest-xdist workers of one run share JAX's persistent compilation cache, so
+# a planner that two test files compile is compiled once
+if run := os.environ.get("PYTEST_XDIST_TESTRUNUID"):
+    jax.config.update(
+        "jax_compilation_cache_dir", os.path.join(tempfile.gettempdir(), f"stgjax-xla-{run}")
+    )
 
 N = 50
 DT = 0.1

@@ -219,3 +219,36 @@ def test_held_acceleration_by_hand():
     # an actor that stops within the hold stays stopped: 10 m/s at -8 stops in 6.25 m
     stop = predict.held_acceleration(2.0)(sd[:1], speed[:1], jnp.array([-8.0]), 50, 0.1)
     np.testing.assert_allclose(stop[-1, 0, 0], 6.25, rtol=1e-6)
+
+
+def test_feasibility_keeps_either_sides_limits_at_the_edge_of_a_safe_distance():
+    # Routine 1's window jumps where a gap crosses the safe distance (inside, the
+    # lead's speed caps it): an ego 2.5 cm inside, within tolerance.gap = 5 cm,
+    # may brake at the outside's comfort rate, which the inside's window forbids
+    from stgjax import graph
+
+    cfg = stgjax.PlannerConfig()
+    lim = Limits.create()
+    v_lead, gap = 14.0, 25.0
+    v = float(safety.rss_speed(gap + cfg.tolerance.gap / 2, v_lead, lim))  # d_safe = gap + 2.5 cm
+    assert float(safety.safe_distance(v, v_lead, lim)) > gap
+    actors, speed = constant_speed_actors([gap + 4.5], [0.0], [v_lead])  # bumper gap 25 m
+    sc = stgjax.make_scenario([0.0, 0.0, v, 0.0], actors, speed)
+
+    def window(slack):
+        c = behavior.constraints_at(
+            sc.ego[:2], sc.actors[0], sc.actor_speed[0], sc.actor_valid[0], sc,
+            ego_speed=jnp.float32(v), slack=slack,
+        )  # fmt: skip
+        return [float(x) for x in graph.longitudinal_window(jnp.float32(v), c, sc.task, cfg.dt)]
+
+    (_, hi_in), (lo_out, hi_out) = window(0.0), window(cfg.tolerance.gap)
+    v_next = min(v - 0.2, hi_out - 0.005)  # braking at <= 2 m/s^2 ...
+    assert lo_out <= v_next <= hi_out  # ... inside the outside's window
+    assert v_next > hi_in + cfg.tolerance.speed  # and above the inside's cap
+    s = np.concatenate([[0.0], v_next * T[1:]])
+    positions = jnp.asarray(np.stack([s, np.zeros_like(s)], 1), jnp.float32)
+    assert not bool(metrics.kinematic_violations(positions, sc, cfg)[0])
+    # 10 cm inside (beyond the tolerance) the inside's window holds
+    deeper = sc.replace(actors=sc.actors.at[..., 0].add(-0.1))
+    assert bool(metrics.kinematic_violations(positions, deeper, cfg)[0])
