@@ -6,9 +6,10 @@ feasible against the prediction and the ego is not already critically close
 to its lead; otherwise it replaces the plan with ``fail_safe``: brake in lane,
 as hard as stopping behind the lead's worst case needs, at least the comfort
 ``a_max_long`` and at most the emergency ``limits.a_brake``. "Critically
-close" is inside the RSS distance without a response time (``critical``):
-only braking now, at up to the emergency deceleration, keeps the ego behind a
-lead that brakes at its maximum. An infeasible plan is never executed.
+close" (``critical``) is inside the RSS distance without a response time, or
+so close that stopping behind a lead braking at its maximum needs more than
+the planner's own braking limit: only braking now, at up to the emergency
+deceleration, keeps the ego behind that lead. An infeasible plan is never executed.
 
 Both closed loops (``closed_loop.drive`` over a recording, ``cosim.run`` in
 SUMO) call it, so a fallback means the same thing in both.
@@ -41,23 +42,34 @@ def _lead(scene: Scenario) -> tuple[jax.Array, jax.Array]:
     return s_lead, v_lead
 
 
-def critical(scene: Scenario) -> jax.Array:
-    """() bool: the ego is inside the RSS distance with zero response time."""
-    s_lead, v_lead = _lead(scene)
-    now = scene.limits.replace(t_response=jnp.zeros_like(scene.limits.t_response))
-    return safety.inside(s_lead, scene.ego[2], v_lead, now, "rss")
-
-
-def fail_safe_decel(scene: Scenario) -> jax.Array:
-    """() the fail-safe's deceleration [m/s^2]: what stopping behind the lead's
-    worst case (it brakes at ``a_brake_lead`` to a stop) needs, with the safe
-    distance of a standing ego left, clipped to [a_max_long, a_brake]."""
+def stopping_decel(scene: Scenario) -> jax.Array:
+    """() the deceleration [m/s^2] that stops the ego behind its lead's worst
+    case (the lead brakes at ``a_brake_lead`` to a stop) with the safe
+    distance of a standing ego left, braking from now (unclipped)."""
     lim = scene.limits
     s_lead, v_lead = _lead(scene)
     hold = safety.safe_distance(jnp.float32(0.0), jnp.float32(0.0), lim)
     room = s_lead - hold + v_lead**2 / (2.0 * lim.a_brake_lead)
-    need = scene.ego[2] ** 2 / (2.0 * jnp.maximum(room, 0.1))
-    return jnp.clip(need, lim.a_max_long, lim.a_brake)
+    return jnp.maximum(scene.ego[2], 0.0) ** 2 / (2.0 * jnp.maximum(room, 0.1))
+
+
+def critical(scene: Scenario) -> jax.Array:
+    """() bool: only the fail-safe can still stop the ego behind its lead's
+    worst case: the ego is inside the RSS distance with zero response time,
+    or stopping needs more than the planner may brake (Routine 1's doubled
+    ``2 a_max_long`` inside a safe distance)."""
+    s_lead, v_lead = _lead(scene)
+    lim = scene.limits
+    now = lim.replace(t_response=jnp.zeros_like(lim.t_response))
+    inside = safety.inside(s_lead, scene.ego[2], v_lead, now, "rss")
+    return inside | (stopping_decel(scene) > 2.0 * lim.a_max_long)
+
+
+def fail_safe_decel(scene: Scenario) -> jax.Array:
+    """() the fail-safe's deceleration [m/s^2]: ``stopping_decel`` clipped to
+    [a_max_long, a_brake]."""
+    lim = scene.limits
+    return jnp.clip(stopping_decel(scene), lim.a_max_long, lim.a_brake)
 
 
 def fail_safe(scene: Scenario, horizon: int, dt: float) -> jax.Array:

@@ -252,3 +252,21 @@ def test_feasibility_keeps_either_sides_limits_at_the_edge_of_a_safe_distance():
     # 10 cm inside (beyond the tolerance) the inside's window holds
     deeper = sc.replace(actors=sc.actors.at[..., 0].add(-0.1))
     assert bool(metrics.kinematic_violations(positions, deeper, cfg)[0])
+
+
+def test_critical_once_stopping_needs_more_than_the_planners_braking():
+    # the traced stress case: the ego at 16 m/s, its lead 20.1 m (bumper gap)
+    # ahead at 5.73 m/s and braking. A standing ego's safe distance is
+    # 3 + 3 * 0.5^2 / 2 + (3 * 0.5)^2 / 16 = 3.515625 m; stopping that far behind
+    # where the lead stops at 8 m/s^2 needs 16^2 / (2 (20.1 - 3.515625 + 5.73^2 /
+    # 16)) = 6.87 m/s^2, more than Routine 1's 6: critical, though outside the
+    # zero-response RSS distance (3 + 16^2 / 16 - 5.73^2 / 16 = 16.95 m < 20.1 m)
+    actors, speed = constant_speed_actors([20.1 + 4.5], [0.0], [5.73])
+    sc = stgjax.make_scenario([0.0, 0.0, 16.0, 0.0], actors, speed)
+    want = 16.0**2 / (2 * (20.1 - 3.515625 + 5.73**2 / 16))
+    np.testing.assert_allclose(float(control.stopping_decel(sc)), want, rtol=1e-5)
+    np.testing.assert_allclose(float(control.fail_safe_decel(sc)), want, rtol=1e-5)
+    assert bool(control.critical(sc))
+    # 5 m farther back stopping needs 16^2 / (2 * 23.64) = 5.42 m/s^2: the planner's
+    far = sc.replace(actors=sc.actors.at[..., 0].add(5.0))
+    assert not bool(control.critical(far))
