@@ -62,6 +62,34 @@ def test_quick_json_matches_the_schema(quick):
         assert f"s] {phase}" in stdout, phase
     assert str(tmp / "out" / "bench.json") in stdout and str(tmp / "b.json") in stdout
     assert "figures: " in stdout and "total " in stdout and "restarted" in stdout
+    # the statistics: every density, both rivals, every score
+    stats = report["statistics"]
+    assert list(stats) == ["low", "medium", "high"]
+    for rows in stats.values():
+        assert list(rows) == ["MFP", "SL2015"]
+        for scores in rows.values():
+            assert set(scores) == {"discomfort", "risk", "distance", "u_total"}
+    assert "## Statistics" in (tmp / "out" / "report.md").read_text()
+
+
+def test_the_plans_are_split_into_calls_of_one_size():
+    for n, n_dev in [(300, 2), (3, 2), (1, 1), (301, 2), (100, 1), (7, 4)]:
+        size, pieces = bench._chunks(n, n_dev)
+        assert size % n_dev == 0 and size <= max(bench.CHUNK * n_dev, n_dev)
+        covered = [i for sl in pieces for i in range(sl.start, sl.stop)]
+        assert covered == list(range(n))  # every scenario once, in order
+        assert all(sl.stop - sl.start <= size for sl in pieces)
+
+
+def test_previous_phases_come_only_from_a_run_of_as_many_scenarios(tmp_path):
+    assert bench._previous_phases(tmp_path, 300) == {}  # no report yet
+    report = {"results": {"low": {"STG": {"n": 100}}, "high": {"STG": {"n": 200}}},
+              "timing": {"phases_s": {"stg_batch": 61.5}}}  # fmt: skip
+    (tmp_path / "bench.json").write_text(json.dumps(report))
+    assert bench._previous_phases(tmp_path, 300) == {"stg_batch": 61.5}
+    assert bench._previous_phases(tmp_path, 9) == {}
+    (tmp_path / "bench.json").write_text("{ truncated")
+    assert bench._previous_phases(tmp_path, 300) == {}
 
 
 @pytest.mark.slow
@@ -69,7 +97,7 @@ def test_a_repeat_run_loads_the_compiled_planner_and_plans_the_same(quick):
     report, _, tmp = quick
     out = subprocess.run(
         [sys.executable, "-m", "stgjax.bench", "--quick", "--no-figures", "--json",
-         str(tmp / "again.json"), "--out", str(tmp / "again"), "--cache", str(tmp / "cache")],
+         str(tmp / "again.json"), "--out", str(tmp / "out"), "--cache", str(tmp / "cache")],
         capture_output=True, text=True, timeout=1500,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr[-3000:]
@@ -78,6 +106,9 @@ def test_a_repeat_run_loads_the_compiled_planner_and_plans_the_same(quick):
     assert any((tmp / "cache" / "xla").iterdir())
     assert again["timing"]["compile_cached"], out.stdout
     assert "from the compilation cache" in out.stdout
+    # the phases say what they took in the last run written to the same folder
+    last = report["timing"]["phases_s"]["stg_batch"]
+    assert f"(the last run here took {last:.0f} s)" in out.stdout, out.stdout
     # the cached executable is the same program: the same plans, to the bit
     for density, per in report["per_scenario"].items():
         for name in ("discomfort", "risk", "distance", "u_total"):
