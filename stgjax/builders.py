@@ -1,5 +1,6 @@
 """Host-side builders of scenarios: ``make_scenario`` from plain arrays,
-``stack`` into a batch, ``index`` back out of one.
+``stack`` into a batch, ``index`` back out of one, ``scene_at`` from a live
+world's state.
 
 They run on the host with numpy, pad to the fixed budgets (actors, lanes,
 reference-path vertices) and end with ``Scenario.validate()``.
@@ -7,6 +8,7 @@ reference-path vertices) and end with ``Scenario.validate()``.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -14,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stgjax import frenet
+from stgjax import frenet, predict
 from stgjax.types import (
     DEFAULT_CAR_SIZE,
     DEFAULT_MAX_ACTORS,
@@ -210,3 +212,86 @@ def index(batch: Scenario, i: int) -> Scenario:
     one = jax.tree.map(lambda x: x[i], batch.replace(meta=()))
     items = dict(batch.meta).get("items")
     return one.replace(meta=items[i] if items is not None else ())
+
+
+@functools.lru_cache(maxsize=8)
+def _predict_jit(predictor, horizon: int, dt: float):
+    """A predictor and ``predict.speeds``, jitted for fixed shapes."""
+
+    def go(sd, speed, accel):
+        pred = predictor(sd, speed, accel, horizon, dt)
+        return pred, predict.speeds(pred, dt)
+
+    return jax.jit(go)
+
+
+def scene_at(
+    template: Scenario,
+    ego: Sequence[float],
+    ego_accel: Sequence[float],
+    sd: Any,
+    speed: Any,
+    accel: Any,
+    size: Any,
+    predictor: predict.Predictor = predict.constant_velocity,
+) -> Scenario:
+    """The planner's scene from a world's state now (for a live simulator).
+
+    Keeps the ``template``'s road, limits, padding and horizon (its
+    ``actors``' N); puts the ego at ``ego`` (4,) (s, d, v_s, v_d) [m, m/s]
+    with ``ego_accel`` (2,) [m/s^2], and the ``template.max_actors`` actors
+    nearest the ego along s (the others are dropped), predicted over the
+    horizon by ``predictor`` (``predict``). A slightly negative ego speed
+    (a stopped plan's float round-off) is clamped to 0.
+
+    Args:
+      sd: (n, 2) actors' centres (s, d) [m]; speed: (n,) and accel: (n,)
+        along the path [m/s, m/s^2]; size: (n, 2) (length, width) [m].
+
+    Raises:
+      ValueError: an input of the wrong shape or not finite (named), or a
+        predictor that returns another shape than (N+1, n, 2).
+    """
+    ego = _array("ego", ego, (4,))
+    ego_accel = _array("ego_accel", ego_accel, (2,))
+    sd, size = _array("sd", sd), _array("size", size)
+    sd, size = (x.reshape(0, 2) if x.size == 0 else x for x in (sd, size))
+    if sd.ndim != 2 or sd.shape[1] != 2:
+        raise ValueError(f"sd has shape {sd.shape}, expected (n, 2) actor centres (s, d)")
+    n_all = sd.shape[0]
+    speed, accel = _array("speed", speed, (n_all,)), _array("accel", accel, (n_all,))
+    if size.shape != (n_all, 2):
+        raise ValueError(f"size has shape {size.shape}, expected ({n_all}, 2) (length, width)")
+    for name, x in (("ego", ego), ("ego_accel", ego_accel), ("sd", sd), ("speed", speed)):
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{name} is not finite: {x}")
+    a, n = template.max_actors, template.horizon
+    dt = float(template.dt)
+    keep = np.argsort(np.abs(sd[:, 0] - ego[0]), kind="stable")[:a]
+    m = len(keep)
+    pad = lambda x: np.concatenate([x[keep], np.zeros((a - m,) + x.shape[1:])])  # noqa: E731
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    pred, pred_speed = _predict_jit(predictor, n, dt)(
+        f32(pad(sd)), f32(pad(speed)), f32(np.nan_to_num(pad(accel)))
+    )
+    if pred.shape != (n + 1, a, 2):
+        name = getattr(predictor, "__name__", "predictor")
+        raise ValueError(
+            f"predictor {name} returned shape {pred.shape} for {a} actors; it must "
+            f"return ({n + 1}, {a}, 2) = (horizon + 1, actors, (s, d))"
+        )
+    valid = np.zeros((n + 1, a), bool)
+    valid[:, :m] = True
+    sizes = np.tile(np.float32(DEFAULT_CAR_SIZE), (a, 1))
+    sizes[:m] = size[keep]
+    return template.replace(
+        ego=f32([ego[0], ego[1], max(ego[2], 0.0), ego[3]]),
+        ego_accel=f32(ego_accel),
+        actors=pred,
+        actor_speed=pred_speed,
+        actor_valid=jnp.asarray(valid),
+        actor_size=f32(sizes),
+        sl2015=f32(np.repeat(ego[None, :2], n + 1, 0)),
+        sl2015_valid=jnp.asarray(False),
+        meta=(),
+    )

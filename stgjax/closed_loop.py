@@ -1,19 +1,19 @@
-"""Receding-horizon driving along a recording: plan, execute the first steps,
-replan warm from the previous weights (``drive``); a plan that is not feasible
-is never executed (``control.safeguard`` brakes in lane instead).
+"""Receding-horizon driving along a recording (``drive``): the controller of
+``stgjax.control`` in a ``Replay`` world.
 
 The actors replay their recording; they do not react to the ego.
 """
 
 from __future__ import annotations
 
-import time
+import dataclasses
 
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from stgjax import control, metrics, planner
+from stgjax import control
 from stgjax.config import PlannerConfig
 from stgjax.types import Scenario
 
@@ -25,12 +25,13 @@ class Drive:
     Attributes:
       positions: (T+1, 2) executed (s, d) [m]; velocities: (T+1, 2) [m/s].
       attention: (T, A) ego<-actor attention of the plan each step came from.
-      feasible: (R,) bool, each replan's plan was feasible.
+      feasible: (R,) bool, each decision's plan was feasible (R decisions:
+        the replans and the steps found critical, ``control.Command``).
       cold: (R,) bool, the plan came from scratch (the first one, and every
         warm replan that was not feasible).
       failsafe: (R,) bool, no feasible plan (or the ego critically close to
         its lead): the fail-safe's braking was executed instead.
-      replan_ms: (R,) wall time of each (re)plan [ms].
+      replan_ms: (R,) wall time of each decision [ms].
     """
 
     positions: jax.Array
@@ -57,6 +58,25 @@ def window(task: Scenario, k0: int, state: jax.Array, accel: jax.Array, horizon:
     )
 
 
+@dataclasses.dataclass
+class Replay:
+    """A ``control.World`` of a recording: the actors replay it (they do not
+    react to the ego); ends when the next step's window would run past it."""
+
+    task: Scenario
+    horizon: int
+    k: int = 0
+
+    def scene(self, ego: np.ndarray, ego_accel: np.ndarray) -> Scenario | None:
+        if self.k + self.horizon > self.task.actors.shape[0] - 1:
+            return None
+        return window(self.task, self.k, ego, ego_accel, self.horizon)
+
+    def advance(self, command: control.Command) -> bool:
+        self.k += 1
+        return True
+
+
 def drive(
     task: Scenario,
     cfg: PlannerConfig | None = None,
@@ -65,16 +85,14 @@ def drive(
     execute: int = 5,
     replan_iters: int = 5,
 ) -> Drive:
-    """Receding-horizon driving along a recording longer than the horizon.
+    """Receding-horizon STG along a recording longer than the horizon.
 
-    Plans from scratch once, then every ``execute`` steps warm-starts from the
-    previous weights (``replan`` with ``replan_iters`` steps) on the next
-    window, and executes the first ``execute`` steps of each plan. A warm
-    replan that is not feasible is replaced by a plan from scratch (``plan``
-    with all of ``cfg``'s iterations and restarts, a fresh key); a plan from
-    scratch that is still infeasible is replaced by the fail-safe
-    (``control.safeguard``). The actors replay their recording (they do not
-    react to the ego).
+    ``control.run`` of ``control.Controller("STG", cfg, execute,
+    replan_iters)`` over a ``Replay`` of ``task``: a plan from scratch, then
+    every ``execute`` steps a warm replan from the previous weights (a plan
+    from scratch when it is infeasible), the fail-safe when no plan is
+    feasible or the ego is critically close to its lead (checked every step).
+    The run ends at the last step whose horizon the recording still covers.
 
     Args:
       task: a ``Scenario`` covering T > horizon steps (``scenarios.merge()``).
@@ -88,40 +106,19 @@ def drive(
         raise ValueError(f"task covers {total} steps, fewer than the horizon {n}")
     if not 1 <= execute <= n:
         raise ValueError(f"execute={execute} must be in 1..{n}")
-    few = cfg.replace(iters=replan_iters)
-    key = planner.default_key(key)
-    state, accel = task.ego, task.ego_accel
-    positions, velocities = [task.ego[None, :2]], [task.ego[None, 2:]]
-    attention, feasible, cold, failsafes, times = [], [], [], [], []
-    params = opt_state = None
-    k = 0
-    while k + n <= total:
-        scene = window(task, k, state, accel, n)
-        t0 = time.perf_counter()
-        p = None if params is None else planner.replan(scene, few, params, opt_state)
-        cold.append(p is None or not bool(p.feasible))
-        if cold[-1]:  # the first plan, or the warm start got stuck
-            key, sub = jax.random.split(key)
-            p = planner.plan(scene, cfg, sub)
-        jax.block_until_ready(p.positions)
-        times.append(1e3 * (time.perf_counter() - t0))
-        params, opt_state = p.params, p.opt_state
-        pos, failsafe = control.safeguard(p.positions, p.feasible, scene, cfg)
-        vel, acc, _ = metrics.kinematics(pos, scene, cfg.dt)
-        positions.append(pos[1 : execute + 1])
-        velocities.append(vel[1 : execute + 1])
-        attention.append(p.attention[:execute])
-        feasible.append(p.feasible)
-        failsafes.append(failsafe)
-        state = jnp.concatenate([pos[execute], vel[execute]])
-        accel = acc[execute]
-        k += execute
+    controller = control.Controller("STG", cfg, execute, replan_iters)
+    trace = control.run(
+        Replay(task, n), controller, np.asarray(task.ego), np.asarray(task.ego_accel), total, key
+    )
+    targets = np.asarray([c.target for c in trace.commands], np.float32)
+    velocities = np.asarray([c.velocity for c in trace.commands], np.float32)
+    attention = np.asarray([c.attention for c in trace.commands], np.float32)
     return Drive(
-        positions=jnp.concatenate(positions),
-        velocities=jnp.concatenate(velocities),
-        attention=jnp.concatenate(attention),
-        feasible=jnp.stack(feasible),
-        cold=jnp.asarray(cold),
-        failsafe=jnp.stack(failsafes),
-        replan_ms=jnp.asarray(times),
+        positions=jnp.concatenate([task.ego[None, :2], jnp.asarray(targets)]),
+        velocities=jnp.concatenate([task.ego[None, 2:], jnp.asarray(velocities)]),
+        attention=jnp.asarray(attention),
+        feasible=jnp.asarray(trace.field("feasible")),
+        cold=jnp.asarray(trace.field("cold")),
+        failsafe=jnp.asarray(trace.field("failsafe")),
+        replan_ms=jnp.asarray(trace.field("ms")),
     )

@@ -2,24 +2,24 @@
 
 ``run(scenario, planner)`` replays the SUMO simulation a traffic scenario was
 recorded from (the same network, routes and seed, from ``scenario.meta``) up
-to the scenario's start, takes the ego out of SUMO's hands and, every
-``execute`` steps, reads the actors around it (a context subscription),
-converts them to the scenario's Frenet frame, predicts their motion over the
-horizon (``DEFAULT_PREDICTOR``: the acceleration of the last 0.5 s held for
-2 s), plans, passes the plan through the fail-safe (``control.safeguard``:
-an infeasible plan is never executed), and moves the ego along the
-first ``execute`` steps of the plan with ``vehicle.moveToXY`` (position and
-heading; ``keepRoute=2`` lets the ego stand anywhere, so a plan's sublane
-position is kept exactly) and ``vehicle.setSpeed`` (what SUMO's drivers see as
-its speed). The other drivers are SUMO's SL2015 / Krauss models: they see the
-ego and react to it.
+to the scenario's start, takes the ego out of SUMO's hands and drives it with
+the controller of ``stgjax.control`` in a ``sumo_world.SumoWorld``: every
+step it reads the actors around the ego (a context subscription), converts
+them to the scenario's Frenet frame, predicts their motion over the horizon
+(``DEFAULT_PREDICTOR``: the acceleration of the last 0.5 s held for 2 s);
+the controller replans every ``execute`` steps (warm STG replans, a plan
+from scratch when a warm one is infeasible) and brakes with its fail-safe
+when no plan is feasible or the ego is critically close to its lead
+(checked every step); the ego is moved with ``vehicle.moveToXY`` (position
+and heading; ``keepRoute=2`` lets the ego stand anywhere, so a plan's
+sublane position is kept exactly) and ``vehicle.setSpeed`` (what SUMO's
+drivers see as its speed). The other drivers are SUMO's SL2015 / Krauss
+models: they see the ego and react to it.
 
 Scripted actor events (``Event``: a lead that brakes, a car that cuts in)
-make stress runs. Planners: ``"STG"`` (warm replans from the previous
-weights, a plan from scratch when a warm one is infeasible, as
-``closed_loop.drive``), ``"MFP"``
-(replanned the same way), ``"SL2015"`` (SUMO drives its own ego: the
-reference), or any function ``Scenario -> (N+1, 2)`` positions.
+make stress runs. Planners: ``"STG"``, ``"MFP"``, ``"SL2015"`` (SUMO
+drives its own ego: the reference), or any function ``Scenario -> (N+1, 2)``
+positions.
 
 One libsumo simulation per process: ``run`` refuses to start while another is
 loaded in the process. ``python -m stgjax.cosim_bench`` runs the closed-loop
@@ -29,25 +29,25 @@ benchmark over parallel processes (``benchmark``).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import tempfile
-import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stgjax import control, frenet, planner, predict, safety
+from stgjax import control, planner, predict, safety
 from stgjax.config import PlannerConfig
 from stgjax.scenarios import generate, networks, simulate
-from stgjax.types import DEFAULT_CAR_SIZE, Scenario
+from stgjax.sumo_world import DEFAULT_PREDICTOR, Event, SumoWorld, lead_gaps
+from stgjax.types import Scenario
+
+__all__ = ["DEFAULT_PREDICTOR", "CosimConfig", "Event", "Run", "run", "score"]
 
 TTC_BOUND = 1.5  # s, nuPlan's time-to-collision bound
 Predictor = predict.Predictor
-DEFAULT_PREDICTOR = predict.held_acceleration(2.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,42 +76,6 @@ class CosimConfig:
                 raise ValueError(f"CosimConfig.{name}={value!r} must be an int >= 1")
         if not self.around > 0:
             raise ValueError(f"CosimConfig.around={self.around} must be > 0 m")
-
-
-@dataclasses.dataclass(frozen=True)
-class Event:
-    """A scripted actor event of a closed-loop run.
-
-    Attributes:
-      time: when it starts, after the scenario's start [s].
-      kind: ``"brake"``: the ego's lead (``safety.leads``) brakes at ``decel``
-        down to ``speed`` and holds it (SUMO's own checks off for it, so it
-        brakes exactly so); ``"cut_in"``: the nearest actor ahead in a lane
-        next to the ego whose gap to the ego is within ``gap`` moves into the
-        ego's lane (SUMO's sublane change, its safety checks off). Both are
-        armed from ``time`` on and act at the first step an actor fits.
-      decel: [m/s^2]; speed: the braking's final speed [m/s].
-      gap: (min, max) bumper-to-bumper gap of a cut-in [m].
-    """
-
-    time: float
-    kind: Literal["brake", "cut_in"] = "brake"
-    decel: float = 8.0
-    speed: float = 0.0
-    gap: tuple[float, float] = (5.0, 8.0)
-
-    def __post_init__(self):
-        if self.kind not in ("brake", "cut_in"):
-            raise ValueError(f"Event.kind={self.kind!r}: use 'brake' or 'cut_in'")
-        if not (np.isfinite(self.time) and self.time >= 0):
-            raise ValueError(f"Event.time={self.time} must be >= 0 s")
-        if not (np.isfinite(self.decel) and self.decel > 0):
-            raise ValueError(f"Event.decel={self.decel} must be > 0 m/s^2")
-        if not (np.isfinite(self.speed) and self.speed >= 0):
-            raise ValueError(f"Event.speed={self.speed} must be >= 0 m/s")
-        lo, hi = self.gap
-        if not 0 <= lo <= hi:
-            raise ValueError(f"Event.gap={self.gap} must be (min, max) with 0 <= min <= max")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,194 +156,6 @@ def _job(meta: dict) -> simulate.Job:
     return generate.job(meta["net_file"], route, meta["density"], meta["sumo_seed"])
 
 
-def _centres(results: dict, ids: list[str]) -> dict[str, np.ndarray]:
-    """Context-subscription results -> centre (n, 2), speed (n,), accel (n,),
-    heading (n,) [rad, math convention], size (n, 2)."""
-    from libsumo import constants as c
-
-    rows = [results[i] for i in ids]
-    front = np.asarray([r[c.VAR_POSITION] for r in rows], np.float64).reshape(-1, 2)
-    angle = np.deg2rad(np.asarray([r[c.VAR_ANGLE] for r in rows], np.float64))
-    size = np.asarray([(r[c.VAR_LENGTH], r[c.VAR_WIDTH]) for r in rows], np.float64).reshape(-1, 2)
-    direction = np.stack([np.sin(angle), np.cos(angle)], -1)  # SUMO: 0 = north, clockwise
-    return dict(
-        centre=front - direction * size[:, :1] / 2,
-        speed=np.asarray([r[c.VAR_SPEED] for r in rows], np.float64),
-        accel=np.asarray([r[c.VAR_ACCELERATION] for r in rows], np.float64),
-        heading=np.pi / 2 - angle,
-        size=size,
-    )
-
-
-@functools.lru_cache(maxsize=1)
-def _frenet_fns():
-    to_frenet = jax.jit(frenet.to_frenet)
-    to_xy = jax.jit(frenet.to_cartesian)
-    heading = jax.jit(frenet.heading)
-    return to_frenet, to_xy, heading
-
-
-def _bucketed(fn, x: np.ndarray, path) -> np.ndarray:
-    """``fn(x, path)`` of a jitted map over the rows of ``x`` (n, ...), with n
-    padded to a power of two (at least 8): the number of actors around the
-    ego changes step by step, and each new count would compile anew."""
-    n = x.shape[0]
-    m = max(8, 1 << (n - 1).bit_length())
-    padded = np.concatenate([x, np.repeat(x[:1], m - n, axis=0)])
-    return np.asarray(fn(jnp.asarray(padded, jnp.float32), path), np.float64)[:n]
-
-
-@functools.lru_cache(maxsize=1)
-def _feasible_jit():
-    from stgjax.metrics import is_feasible
-
-    return jax.jit(is_feasible, static_argnums=2)
-
-
-@dataclasses.dataclass
-class _Observation:
-    """The ego and the actors around it now, in the scenario's Frenet frame."""
-
-    ego_sd: np.ndarray  # (2,) [m]
-    ego_speed: float  # [m/s]
-    ids: list[str]
-    sd: np.ndarray  # (n, 2) [m]
-    along: np.ndarray  # (n,) speed along the path [m/s]
-    accel: np.ndarray  # (n,) acceleration along the path [m/s^2]
-    size: np.ndarray  # (n, 2) [m]
-
-
-def _observe(ego_id: str, path) -> _Observation:
-    import libsumo
-
-    v = libsumo.vehicle
-    to_frenet, _, heading_at = _frenet_fns()
-    ego = _centres({ego_id: v.getSubscriptionResults(ego_id)}, [ego_id])
-    ego_sd = np.asarray(to_frenet(jnp.asarray(ego["centre"], jnp.float32), path), np.float64)[0]
-    around = v.getContextSubscriptionResults(ego_id)
-    ids = sorted(i for i in around if i != ego_id)
-    if not ids:
-        empty = np.zeros(0)
-        return _Observation(
-            ego_sd, float(ego["speed"][0]), ids, np.zeros((0, 2)), empty, empty, np.zeros((0, 2))
-        )
-    a = _centres(around, ids)
-    sd = _bucketed(to_frenet, a["centre"], path)
-    cos = np.cos(a["heading"] - _bucketed(heading_at, sd[:, 0], path))
-    return _Observation(
-        ego_sd, float(ego["speed"][0]), ids, sd, a["speed"] * cos, a["accel"] * cos, a["size"]
-    )
-
-
-# --------------------------------------------------------------------------- events
-
-
-class _Events:
-    """Applies scripted ``Event``s to SUMO's vehicles, step by step, and
-    records what each met."""
-
-    def __init__(self, events, scenario: Scenario, dt: float):
-        self.events = tuple(events)
-        self.dt = dt
-        self.ego_size = np.asarray(scenario.ego_size, np.float64)
-        self.limits = scenario.limits
-        self.lane_width = float(scenario.lane_width)
-        self.records = [dict(kind=e.kind, time=e.time, actor=None) for e in self.events]
-        self.braking: dict[str, tuple[float, float]] = {}  # actor -> (decel, final speed)
-
-    def _path_actors(self, obs: _Observation) -> tuple[np.ndarray, np.ndarray]:
-        return _lead_gaps(obs.ego_sd, self.ego_size, obs.sd, obs.size)
-
-    def _engage(self, rec: dict, i: int, gap: float, obs: _Observation, step: int) -> None:
-        v_e, v_a = obs.ego_speed, float(obs.along[i])
-        b = float(self.limits.a_brake)
-        if rec["kind"] == "brake":  # the lead stops: the ego must stop behind it
-            need = v_e**2 / (2 * b) - v_a**2 / (2 * float(self.limits.a_brake_lead))
-        else:  # the cut-in car holds its speed
-            need = max(v_e - v_a, 0.0) ** 2 / (2 * b)
-        rec.update(step=step, gap=gap, v_ego=v_e, v_actor=v_a, avoidable=bool(gap > need))
-
-    def step(self, k: int, obs: _Observation) -> None:
-        """Before SUMO's step k -> k+1, with the observation of step k."""
-        import libsumo
-
-        v = libsumo.vehicle
-        lead, gap = self._path_actors(obs) if obs.ids else (np.zeros(0, bool), np.zeros(0))
-        for e, rec in zip(self.events, self.records, strict=True):
-            if k * self.dt < e.time - 1e-9 or rec["actor"] is not None:
-                pass
-            elif e.kind == "brake" and lead.any():  # armed until the ego has a lead
-                i = int(np.argmin(np.where(lead, gap, np.inf)))
-                rec["actor"] = obs.ids[i]
-                self.braking[obs.ids[i]] = (e.decel, e.speed)
-                v.setSpeedMode(obs.ids[i], 0)
-                v.setLaneChangeMode(obs.ids[i], 0)
-                self._engage(rec, i, float(gap[i]), obs, k)
-            elif e.kind == "cut_in" and obs.ids:  # armed until a car fits the gap
-                dd = obs.sd[:, 1] - obs.ego_sd[1]
-                side = (~lead) & (np.abs(dd) < 1.5 * self.lane_width) & (gap >= e.gap[0])
-                side &= gap <= e.gap[1]
-                if side.any():
-                    i = int(np.argmin(np.where(side, gap, np.inf)))
-                    rec["actor"] = obs.ids[i]
-                    rec["started"] = k
-                    v.setLaneChangeMode(obs.ids[i], 0)
-                    v.changeSublane(obs.ids[i], float(-dd[i]))
-            if e.kind == "cut_in" and rec["actor"] in obs.ids and "step" not in rec:
-                i = obs.ids.index(rec["actor"])
-                if lead[i]:
-                    self._engage(rec, i, float(gap[i]), obs, k)
-        for actor, (decel, final) in self.braking.items():
-            if actor in obs.ids:
-                now = float(obs.along[obs.ids.index(actor)])
-                v.setSpeed(actor, max(now - decel * self.dt, final))
-
-
-# --------------------------------------------------------------------------- planners
-
-
-class _Policy:
-    """Plans the next horizon from a scene; remembers what a warm start needs."""
-
-    def __init__(self, name: str | Callable, cfg: PlannerConfig, cc: CosimConfig, key):
-        self.name, self.cfg, self.key = name, cfg, key
-        self.few = cfg.replace(iters=cc.replan_iters)
-        self.params = self.opt_state = None
-
-    def plan(self, scene: Scenario) -> tuple[jax.Array, jax.Array, bool]:
-        """(N+1, 2) positions, feasible against the prediction, from scratch."""
-        from stgjax.baselines import frenet as mfp
-
-        feasible = _feasible_jit()
-        if callable(self.name):
-            pos = jnp.asarray(np.asarray(self.name(scene), np.float64), jnp.float32)
-            if pos.shape != (self.cfg.horizon + 1, 2):
-                raise ValueError(
-                    f"the planner function returned shape {pos.shape}; it must return "
-                    f"({self.cfg.horizon + 1}, 2) Frenet positions"
-                )
-            return pos, feasible(pos, scene, self.cfg), False
-        if self.name == "MFP":
-            p = mfp.frenet_plan(scene, self.cfg)
-            return p.positions, feasible(p.positions, scene, self.cfg) & p.found, False
-        p = None
-        if self.params is not None:
-            p = planner.replan(scene, self.few, self.params, self.opt_state)
-        cold = p is None or not bool(p.feasible)
-        if cold:
-            self.key, sub = jax.random.split(self.key)
-            p = planner.plan(scene, self.cfg, sub)
-        self.params, self.opt_state = p.params, p.opt_state
-        return p.positions, p.feasible, cold
-
-    def __call__(self, scene: Scenario) -> tuple[np.ndarray, bool, bool, bool]:
-        """(N+1, 2) positions to execute, the plan was feasible, from scratch,
-        the fail-safe took over (``control.safeguard``)."""
-        pos, ok, cold = self.plan(scene)
-        safe, failsafe = control.safeguard(pos, ok, scene, self.cfg)
-        return np.asarray(safe, np.float64), bool(ok), cold, bool(failsafe)
-
-
 def run(
     scenario: Scenario,
     planner_name: str | Callable[[Scenario], Any] = "STG",
@@ -402,9 +178,7 @@ def run(
       predictor: ``predict.Predictor``, ``(sd (n, 2), speed (n,), accel (n,),
         horizon, dt) -> (N+1, n, 2)``; by default the measured acceleration held
         for 2 s (``predict.held_acceleration``). The acceleration is measured
-        as the change of speed over the last ``ACCEL_WINDOW`` steps: SUMO's
-        own per-step acceleration carries its drivers' dawdling (-3 m/s^2
-        spikes of cars that keep their speed).
+        as the change of speed over the last ``sumo_world.ACCEL_WINDOW`` steps.
       events: scripted actor events (``Event``).
 
     Raises:
@@ -427,33 +201,25 @@ def run(
     meta = _origin(scenario)
     if cc.execute > cfg.horizon:
         raise ValueError(f"CosimConfig.execute={cc.execute} exceeds the horizon {cfg.horizon}")
-    dt = cfg.dt
-    steps = int(round(cc.duration / dt))
+    steps = int(round(cc.duration / cfg.dt))
     if steps < 1:
-        raise ValueError(f"CosimConfig.duration={cc.duration} s is shorter than one step of {dt} s")
+        raise ValueError(
+            f"CosimConfig.duration={cc.duration} s is shorter than one step of {cfg.dt} s"
+        )
     if libsumo.simulation.isLoaded():
         raise ValueError(
             "a libsumo simulation is already running in this process (one per process)"
         )
+    controller = (
+        None
+        if planner_name == "SL2015"
+        else control.Controller(planner_name, cfg, cc.execute, cc.replan_iters)
+    )
     job = _job(meta)
     net = sumolib.net.readNet(job.net_file)
     route_length = sum(net.getEdge(e).getLength() for e in job.route)
-    path = scenario.reference_path
-    path_end = float(np.asarray(path.s)[np.asarray(path.valid)][-1])
     ego_id = meta["ego_id"]
     k0 = int(round(meta["t0"] / simulate.STEP))
-    name = (
-        planner_name
-        if isinstance(planner_name, str)
-        else getattr(planner_name, "__name__", "custom")
-    )
-    policy = (
-        None
-        if planner_name == "SL2015"
-        else _Policy(planner_name, cfg, cc, planner.default_key(key))
-    )
-    script = _Events(events, scenario, dt)
-    rec = _Recorder()
     with tempfile.TemporaryDirectory() as tmp:
         routes = Path(tmp) / "r.rou.xml"
         routes.write_text(simulate.routes_xml(job, route_length))
@@ -478,237 +244,76 @@ def run(
             ]
             v.subscribeContext(ego_id, c.CMD_GET_VEHICLE_VARIABLE, cc.around, variables)
             v.subscribe(ego_id, variables)
-            if policy is not None:
+            world = SumoWorld(ego_id, scenario, cfg, predictor, events)
+            if controller is None:
+                world.drive_itself(steps)
+                trace = None
+            else:
                 v.setSpeedMode(ego_id, 0)
                 v.setLaneChangeMode(ego_id, 0)
-            ended = _loop(
-                rec, policy, script, scenario, cfg, cc, ego_id, path, path_end, steps, predictor
-            )
+                o = world.obs
+                start = np.array([o.ego_sd[0], o.ego_sd[1], o.ego_speed, 0.0])
+                trace = control.run(world, controller, start, scenario.ego_accel, steps, key)
         finally:
             libsumo.close()
-    return rec.run(name, dt, ended, script.records)
+    name = "SL2015" if controller is None else controller.name
+    return _pack(name, cfg.dt, world, trace)
 
 
-class _Recorder:
-    """What a run saw, step by step; ``run`` packs it into a ``Run``."""
-
-    def __init__(self):
-        self.positions, self.commanded, self.speed = [], [], []
-        self.seen, self.speeds, self.sizes, self.collided = [], [], {}, []
-        self.replans, self.cold, self.feasible, self.ms = [], [], [], []
-        self.conflict, self.failsafe, self.plans, self.predicted = [], [], [], []
-
-    def observed(self, obs: _Observation, commanded: np.ndarray) -> None:
-        self.positions.append(obs.ego_sd)
-        self.commanded.append(commanded)
-        self.speed.append(obs.ego_speed)
-        self.seen.append(dict(zip(obs.ids, map(tuple, obs.sd), strict=True)))
-        self.speeds.append(dict(zip(obs.ids, obs.along.tolist(), strict=True)))
-        self.sizes.update(zip(obs.ids, map(tuple, obs.size), strict=True))
-
-    def run(self, name: str, dt: float, ended: str, events: list[dict]) -> Run:
-        all_ids = tuple(sorted({i for row in self.seen for i in row}))
-        slot = {i: m for m, i in enumerate(all_ids)}
-        actors = np.full((len(self.seen), len(all_ids), 2), np.nan)
-        actor_speed = np.full((len(self.seen), len(all_ids)), np.nan)
-        for t, (row, sp_row) in enumerate(zip(self.seen, self.speeds, strict=True)):
-            for i, xy in row.items():
-                actors[t, slot[i]] = xy
-                actor_speed[t, slot[i]] = sp_row[i]
-        return Run(
-            planner=name,
-            positions=np.asarray(self.positions),
-            commanded=np.asarray(self.commanded),
-            actors=actors,
-            actor_ids=all_ids,
-            actor_size=np.asarray([self.sizes[i] for i in all_ids]).reshape(-1, 2),
-            actor_speed=actor_speed,
-            sumo_collision=np.asarray(self.collided, bool),
-            replans=np.asarray(self.replans, int),
-            cold=np.asarray(self.cold, bool),
-            feasible=np.asarray(self.feasible, bool),
-            replan_ms=np.asarray(self.ms),
-            conflict=np.asarray(self.conflict, bool),
-            failsafe=np.asarray(self.failsafe, bool),
-            plans=np.asarray(self.plans) if self.plans else np.zeros((0, 0, 2)),
-            predicted=np.asarray(self.predicted) if self.predicted else np.zeros((0, 0, 0, 2)),
-            ego_speed=np.asarray(self.speed),
-            events=tuple(events),
-            dt=dt,
-            ended=ended,
+def _pack(name: str, dt: float, world: SumoWorld, trace: control.Trace | None) -> Run:
+    """A ``Run`` from what the world observed and the controller decided."""
+    obs = world.observations
+    all_ids = tuple(sorted({i for o in obs for i in o.ids}))
+    slot = {i: m for m, i in enumerate(all_ids)}
+    actors = np.full((len(obs), len(all_ids), 2), np.nan)
+    actor_speed = np.full((len(obs), len(all_ids)), np.nan)
+    sizes = {}
+    for t, o in enumerate(obs):
+        cols = [slot[i] for i in o.ids]
+        actors[t, cols] = o.sd
+        actor_speed[t, cols] = o.along
+        sizes.update(zip(o.ids, map(tuple, o.size), strict=True))
+    if trace is None:
+        decisions = dict(replans=np.zeros(0, int), conflict=np.zeros(0, bool))
+        for f in ("cold", "feasible", "failsafe"):
+            decisions[f] = np.zeros(0, bool)
+        decisions.update(replan_ms=np.zeros(0), plans=np.zeros((0, 0, 2)))
+        decisions.update(predicted=np.zeros((0, 0, 0, 2)))
+    else:
+        at = trace.steps
+        bounds = np.append(at, len(world.conflict))
+        met = [any(world.conflict[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        feasible, failsafe = trace.field("feasible"), trace.field("failsafe")
+        decisions = dict(
+            replans=at,
+            cold=trace.field("cold"),
+            feasible=feasible,
+            failsafe=failsafe,
+            replan_ms=trace.field("ms").astype(float),
+            conflict=np.asarray(met, bool) & feasible & ~failsafe,
+            plans=np.asarray([d.plan for d in trace.decisions]),
+            predicted=np.asarray(
+                [
+                    np.where(np.asarray(sc.actor_valid)[..., None], np.asarray(sc.actors), np.nan)
+                    for sc in trace.scenes
+                ]
+            ),
         )
-
-
-def _move_ego(ego_id: str, plan_pos: np.ndarray, j: int, path, ego_len: float, dt: float):
-    """Puts SUMO's ego at step j of the plan: position, heading and speed."""
-    import libsumo
-
-    _, to_xy, heading_at = _frenet_fns()
-    target = plan_pos[j]
-    vel = (plan_pos[j] - plan_pos[j - 1]) / dt
-    s_head = float(heading_at(jnp.float32(target[0]), path))
-    # heading from the velocity; near standstill the lateral rounding of a stopped
-    # plan would swing it (and the front bumper SUMO places) sideways: damp it
-    theta = s_head + np.arctan2(vel[1], max(vel[0], 1.0))
-    centre = np.asarray(to_xy(jnp.asarray(target, jnp.float32), path), np.float64)
-    front = centre + np.array([np.cos(theta), np.sin(theta)]) * ego_len / 2
-    angle = float(np.degrees(np.pi / 2 - theta) % 360.0)
-    libsumo.vehicle.moveToXY(
-        ego_id, "", -1, float(front[0]), float(front[1]), angle=angle, keepRoute=2
+    return Run(
+        planner=name,
+        positions=np.asarray([o.ego_sd for o in obs]),
+        commanded=np.asarray(world.commanded),
+        actors=actors,
+        actor_ids=all_ids,
+        actor_size=np.asarray([sizes[i] for i in all_ids]).reshape(-1, 2),
+        actor_speed=actor_speed,
+        sumo_collision=np.asarray(world.collided, bool),
+        ego_speed=np.asarray([o.ego_speed for o in obs]),
+        events=tuple(world.script.records),
+        dt=dt,
+        ended=world.ended,
+        **decisions,
     )
-    libsumo.vehicle.setSpeed(ego_id, float(np.hypot(*vel)))
-
-
-ACCEL_WINDOW = 5  # steps (0.5 s) over which an actor's acceleration is measured
-
-
-def _measured_accel(rec: _Recorder, obs: _Observation, dt: float) -> np.ndarray:
-    """(n,) each actor's change of speed over the last ``ACCEL_WINDOW`` steps
-    [m/s^2]; SUMO's per-step value for an actor seen for less long."""
-    if len(rec.speeds) <= ACCEL_WINDOW:
-        return obs.accel
-    then = rec.speeds[-1 - ACCEL_WINDOW]
-    return np.asarray(
-        [
-            (obs.along[i] - then[a]) / (ACCEL_WINDOW * dt) if a in then else obs.accel[i]
-            for i, a in enumerate(obs.ids)
-        ],
-        np.float64,
-    )
-
-
-def _loop(rec, policy, script, scenario, cfg, cc, ego_id, path, path_end, steps, predictor) -> str:
-    """The closed loop proper: observe, (re)plan, move, step; returns why it ended."""
-    import libsumo
-
-    v = libsumo.vehicle
-    dt, n = cfg.dt, cfg.horizon
-    ego_len = float(scenario.ego_size[0])
-    obs = _observe(ego_id, path)  # the first state: the scenario's (subscriptions report at once)
-    state = np.array([obs.ego_sd[0], obs.ego_sd[1], obs.ego_speed, 0.0])
-    accel = np.asarray(scenario.ego_accel, np.float64)
-    rec.observed(obs, obs.ego_sd)
-    plan_pos = None
-    k = 0
-    while k < steps:
-        if state[0] + state[2] * n * dt > path_end or ego_id not in v.getIDList():
-            return "end of road"
-        if policy is not None:
-            obs = dataclasses.replace(obs, accel=_measured_accel(rec, obs, dt))
-            scene = _scene(scenario, state, accel, obs, predictor, n, dt)
-            t0 = time.perf_counter()
-            plan_pos, ok, cold, failsafe = policy(scene)
-            rec.ms.append(1e3 * (time.perf_counter() - t0))
-            rec.replans.append(k)
-            rec.cold.append(cold)
-            rec.feasible.append(ok)
-            rec.failsafe.append(failsafe)
-            rec.plans.append(plan_pos)
-            rec.predicted.append(
-                np.where(np.asarray(scene.actor_valid)[..., None], np.asarray(scene.actors), np.nan)
-            )
-        conflict = False
-        for j in range(1, cc.execute + 1):
-            if k >= steps:
-                break
-            script.step(k, obs)
-            if policy is not None:
-                _move_ego(ego_id, plan_pos, j, path, ego_len, dt)
-            libsumo.simulationStep()
-            k += 1
-            rec.collided.append(ego_id in libsumo.simulation.getCollidingVehiclesIDList())
-            if ego_id not in v.getIDList():
-                return "end of road"
-            obs = _observe(ego_id, path)
-            rec.observed(obs, plan_pos[j] if policy is not None else obs.ego_sd)
-            if policy is not None:
-                conflict |= _conflict(obs, scenario, cfg)
-        if policy is not None:
-            rec.conflict.append(conflict and rec.feasible[-1] and not rec.failsafe[-1])
-            j = min(j, cc.execute)
-            vel = (plan_pos[j] - plan_pos[j - 1]) / dt
-            prev = (plan_pos[j - 1] - plan_pos[j - 2]) / dt if j >= 2 else state[2:]
-            state = np.array([plan_pos[j, 0], plan_pos[j, 1], vel[0], vel[1]])
-            accel = (vel - prev) / dt
-        else:
-            prev_speed = state[2]
-            state = np.array([obs.ego_sd[0], obs.ego_sd[1], obs.ego_speed, 0.0])
-            accel = np.array([(obs.ego_speed - prev_speed) / dt, 0.0])
-    return "duration"
-
-
-def _scene(
-    template: Scenario, state, accel, obs: _Observation, predictor, n: int, dt: float
-) -> Scenario:
-    """The planner's scenario now: the ego's state, the nearest ``max_actors``
-    actors as predicted."""
-    a = template.max_actors
-    sd = obs.sd
-    order = np.argsort(np.abs(sd[:, 0] - state[0]))[:a] if len(sd) else np.zeros(0, int)
-    sd, along, acc, size = sd[order], obs.along[order], obs.accel[order], obs.size[order]
-    m = len(order)
-    actors = np.zeros((n + 1, a, 2), np.float32)
-    speed = np.zeros((n + 1, a), np.float32)
-    if m:
-        pred = np.asarray(predictor(sd, along, acc, n, dt), np.float32)
-        if pred.shape != (n + 1, m, 2):
-            name = getattr(predictor, "__name__", "predictor")
-            raise ValueError(
-                f"predictor {name} returned shape {pred.shape} for {m} actors; it must "
-                f"return ({n + 1}, {m}, 2) = (horizon + 1, actors, (s, d))"
-            )
-        actors[:, :m] = pred
-        speed[:, :m] = np.asarray(predict.speeds(jnp.asarray(pred), dt))
-    valid = np.zeros((n + 1, a), bool)
-    valid[:, :m] = True
-    sizes = np.tile(np.float32(DEFAULT_CAR_SIZE), (a, 1))
-    sizes[:m] = size
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    return template.replace(
-        ego=f32(np.asarray([state[0], state[1], max(state[2], 0.0), state[3]])),
-        ego_accel=f32(accel),
-        actors=f32(actors),
-        actor_speed=f32(speed),
-        actor_valid=jnp.asarray(valid),
-        actor_size=f32(sizes),
-        sl2015=f32(np.repeat(state[None, :2], n + 1, 0)),
-        sl2015_valid=jnp.asarray(False),
-        meta=(),
-    )
-
-
-def _lead_gaps(ego_sd, ego_size, sd, size) -> tuple[np.ndarray, np.ndarray]:
-    """``safety.leads`` on host arrays of any leading shape: (lead, gap)."""
-    valid = np.isfinite(sd[..., 0])
-    lead, gap = safety.leads(
-        jnp.asarray(np.nan_to_num(ego_sd), jnp.float32),
-        jnp.asarray(ego_size, jnp.float32),
-        jnp.asarray(np.nan_to_num(sd, nan=-1e6), jnp.float32),
-        jnp.asarray(size, jnp.float32),
-        jnp.asarray(valid),
-    )
-    return np.asarray(lead) & valid, np.asarray(gap, np.float64)
-
-
-def _conflict(obs: _Observation, scenario: Scenario, cfg: PlannerConfig) -> bool:
-    """The ego overlaps an actor, or is inside a lead's safe distance (``safety``)."""
-    if not len(obs.sd):
-        return False
-    ego_size = np.asarray(scenario.ego_size, np.float64)
-    reach = (ego_size + obs.size) / 2
-    delta = obs.sd - obs.ego_sd
-    overlap = np.any((np.abs(delta[:, 0]) < reach[:, 0]) & (np.abs(delta[:, 1]) < reach[:, 1]))
-    lead, gap = _lead_gaps(obs.ego_sd, ego_size, obs.sd, obs.size)
-    inside = np.asarray(
-        safety.inside(
-            jnp.asarray(gap, jnp.float32),
-            jnp.float32(obs.ego_speed),
-            jnp.asarray(obs.along, jnp.float32),
-            scenario.limits,
-            cfg.safety,
-        )
-    )
-    return bool(overlap or np.any(lead & inside))
 
 
 # --------------------------------------------------------------------------- metrics
@@ -751,7 +356,7 @@ def score(r: Run, scenario: Scenario, rule: safety.Rule = "rss") -> dict[str, fl
     )
     speed = r.ego_speed
     if len(r.actor_ids):
-        lead, gap = _lead_gaps(pos, ego_size, r.actors, r.actor_size)
+        lead, gap = lead_gaps(pos, ego_size, r.actors, r.actor_size)
         v_lead = np.nan_to_num(r.actor_speed)
         inside = np.asarray(
             safety.inside(

@@ -216,7 +216,9 @@ def test_drive_replans_along_a_longer_recording():
     task = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], actors, speed, horizon=120)
     d = stgjax.drive(task, SMALL, execute=10, replan_iters=3)
     steps = d.positions.shape[0] - 1
-    assert steps == 80 and d.feasible.shape == (8,)  # windows at k = 0, 10, ..., 70
+    # a step at k needs the window k..k+50 of the 120-step recording: k = 0..70,
+    # replans at k = 0, 10, ..., 70 (no step was critical: 8 decisions)
+    assert steps == 71 and d.feasible.shape == (8,) and d.attention.shape == (71, task.max_actors)
     executed = task.replace(
         actors=task.actors[: steps + 1], actor_valid=task.actor_valid[: steps + 1]
     )

@@ -1,0 +1,352 @@
+"""The SUMO side of the closed loop: a ``control.World`` of a live libsumo
+simulation (``SumoWorld``), the observation of the actors around the ego in
+the scenario's Frenet frame, moving the ego, and scripted actor events
+(``Event``).
+
+``cosim.run`` loads the simulation and drives a ``SumoWorld`` with the
+controller of ``stgjax.control``.
+
+Not for: starting SUMO (``cosim.run``), scoring a run (``cosim.score``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from stgjax import builders, control, frenet, predict, safety
+from stgjax.config import PlannerConfig
+from stgjax.types import Scenario
+
+DEFAULT_PREDICTOR = predict.held_acceleration(2.0)
+ACCEL_WINDOW = 5  # steps (0.5 s) over which an actor's acceleration is measured
+
+
+@dataclasses.dataclass(frozen=True)
+class Event:
+    """A scripted actor event of a closed-loop run.
+
+    Attributes:
+      time: when it starts, after the scenario's start [s].
+      kind: ``"brake"``: the ego's lead (``safety.leads``) brakes at ``decel``
+        down to ``speed`` and holds it (SUMO's own checks off for it, so it
+        brakes exactly so); ``"cut_in"``: the nearest actor ahead in a lane
+        next to the ego whose gap to the ego is within ``gap`` moves into the
+        ego's lane (SUMO's sublane change, its safety checks off). Both are
+        armed from ``time`` on and act at the first step an actor fits.
+      decel: [m/s^2]; speed: the braking's final speed [m/s].
+      gap: (min, max) bumper-to-bumper gap of a cut-in [m].
+    """
+
+    time: float
+    kind: Literal["brake", "cut_in"] = "brake"
+    decel: float = 8.0
+    speed: float = 0.0
+    gap: tuple[float, float] = (5.0, 8.0)
+
+    def __post_init__(self):
+        if self.kind not in ("brake", "cut_in"):
+            raise ValueError(f"Event.kind={self.kind!r}: use 'brake' or 'cut_in'")
+        if not (np.isfinite(self.time) and self.time >= 0):
+            raise ValueError(f"Event.time={self.time} must be >= 0 s")
+        if not (np.isfinite(self.decel) and self.decel > 0):
+            raise ValueError(f"Event.decel={self.decel} must be > 0 m/s^2")
+        if not (np.isfinite(self.speed) and self.speed >= 0):
+            raise ValueError(f"Event.speed={self.speed} must be >= 0 m/s")
+        lo, hi = self.gap
+        if not 0 <= lo <= hi:
+            raise ValueError(f"Event.gap={self.gap} must be (min, max) with 0 <= min <= max")
+
+
+def _centres(results: dict, ids: list[str]) -> dict[str, np.ndarray]:
+    """Context-subscription results -> centre (n, 2), speed (n,), accel (n,),
+    heading (n,) [rad, math convention], size (n, 2)."""
+    from libsumo import constants as c
+
+    rows = [results[i] for i in ids]
+    front = np.asarray([r[c.VAR_POSITION] for r in rows], np.float64).reshape(-1, 2)
+    angle = np.deg2rad(np.asarray([r[c.VAR_ANGLE] for r in rows], np.float64))
+    size = np.asarray([(r[c.VAR_LENGTH], r[c.VAR_WIDTH]) for r in rows], np.float64).reshape(-1, 2)
+    direction = np.stack([np.sin(angle), np.cos(angle)], -1)  # SUMO: 0 = north, clockwise
+    return dict(
+        centre=front - direction * size[:, :1] / 2,
+        speed=np.asarray([r[c.VAR_SPEED] for r in rows], np.float64),
+        accel=np.asarray([r[c.VAR_ACCELERATION] for r in rows], np.float64),
+        heading=np.pi / 2 - angle,
+        size=size,
+    )
+
+
+@functools.lru_cache(maxsize=1)
+def _frenet_fns():
+    to_frenet = jax.jit(frenet.to_frenet)
+    to_xy = jax.jit(frenet.to_cartesian)
+    heading = jax.jit(frenet.heading)
+    return to_frenet, to_xy, heading
+
+
+def _bucketed(fn, x: np.ndarray, path) -> np.ndarray:
+    """``fn(x, path)`` of a jitted map over the rows of ``x`` (n, ...), with n
+    padded to a power of two (at least 8): the number of actors around the
+    ego changes step by step, and each new count would compile anew."""
+    n = x.shape[0]
+    m = max(8, 1 << (n - 1).bit_length())
+    padded = np.concatenate([x, np.repeat(x[:1], m - n, axis=0)])
+    return np.asarray(fn(jnp.asarray(padded, jnp.float32), path), np.float64)[:n]
+
+
+@functools.lru_cache(maxsize=1)
+def _feasible_jit():
+    from stgjax.metrics import is_feasible
+
+    return jax.jit(is_feasible, static_argnums=2)
+
+
+@dataclasses.dataclass
+class _Observation:
+    """The ego and the actors around it now, in the scenario's Frenet frame."""
+
+    ego_sd: np.ndarray  # (2,) [m]
+    ego_speed: float  # [m/s]
+    ids: list[str]
+    sd: np.ndarray  # (n, 2) [m]
+    along: np.ndarray  # (n,) speed along the path [m/s]
+    accel: np.ndarray  # (n,) acceleration along the path [m/s^2]
+    size: np.ndarray  # (n, 2) [m]
+
+
+def _observe(ego_id: str, path) -> _Observation:
+    import libsumo
+
+    v = libsumo.vehicle
+    to_frenet, _, heading_at = _frenet_fns()
+    ego = _centres({ego_id: v.getSubscriptionResults(ego_id)}, [ego_id])
+    ego_sd = np.asarray(to_frenet(jnp.asarray(ego["centre"], jnp.float32), path), np.float64)[0]
+    around = v.getContextSubscriptionResults(ego_id)
+    ids = sorted(i for i in around if i != ego_id)
+    if not ids:
+        empty = np.zeros(0)
+        return _Observation(
+            ego_sd, float(ego["speed"][0]), ids, np.zeros((0, 2)), empty, empty, np.zeros((0, 2))
+        )
+    a = _centres(around, ids)
+    sd = _bucketed(to_frenet, a["centre"], path)
+    cos = np.cos(a["heading"] - _bucketed(heading_at, sd[:, 0], path))
+    return _Observation(
+        ego_sd, float(ego["speed"][0]), ids, sd, a["speed"] * cos, a["accel"] * cos, a["size"]
+    )
+
+
+class _Events:
+    """Applies scripted ``Event``s to SUMO's vehicles, step by step, and
+    records what each met."""
+
+    def __init__(self, events, scenario: Scenario, dt: float):
+        self.events = tuple(events)
+        self.dt = dt
+        self.ego_size = np.asarray(scenario.ego_size, np.float64)
+        self.limits = scenario.limits
+        self.lane_width = float(scenario.lane_width)
+        self.records = [dict(kind=e.kind, time=e.time, actor=None) for e in self.events]
+        self.braking: dict[str, tuple[float, float]] = {}  # actor -> (decel, final speed)
+
+    def _path_actors(self, obs: _Observation) -> tuple[np.ndarray, np.ndarray]:
+        return lead_gaps(obs.ego_sd, self.ego_size, obs.sd, obs.size)
+
+    def _engage(self, rec: dict, i: int, gap: float, obs: _Observation, step: int) -> None:
+        v_e, v_a = obs.ego_speed, float(obs.along[i])
+        b = float(self.limits.a_brake)
+        if rec["kind"] == "brake":  # the lead stops: the ego must stop behind it
+            need = v_e**2 / (2 * b) - v_a**2 / (2 * float(self.limits.a_brake_lead))
+        else:  # the cut-in car holds its speed
+            need = max(v_e - v_a, 0.0) ** 2 / (2 * b)
+        rec.update(step=step, gap=gap, v_ego=v_e, v_actor=v_a, avoidable=bool(gap > need))
+
+    def step(self, k: int, obs: _Observation) -> None:
+        """Before SUMO's step k -> k+1, with the observation of step k."""
+        import libsumo
+
+        v = libsumo.vehicle
+        lead, gap = self._path_actors(obs) if obs.ids else (np.zeros(0, bool), np.zeros(0))
+        for e, rec in zip(self.events, self.records, strict=True):
+            if k * self.dt < e.time - 1e-9 or rec["actor"] is not None:
+                pass
+            elif e.kind == "brake" and lead.any():  # armed until the ego has a lead
+                i = int(np.argmin(np.where(lead, gap, np.inf)))
+                rec["actor"] = obs.ids[i]
+                self.braking[obs.ids[i]] = (e.decel, e.speed)
+                v.setSpeedMode(obs.ids[i], 0)
+                v.setLaneChangeMode(obs.ids[i], 0)
+                self._engage(rec, i, float(gap[i]), obs, k)
+            elif e.kind == "cut_in" and obs.ids:  # armed until a car fits the gap
+                dd = obs.sd[:, 1] - obs.ego_sd[1]
+                side = (~lead) & (np.abs(dd) < 1.5 * self.lane_width) & (gap >= e.gap[0])
+                side &= gap <= e.gap[1]
+                if side.any():
+                    i = int(np.argmin(np.where(side, gap, np.inf)))
+                    rec["actor"] = obs.ids[i]
+                    rec["started"] = k
+                    v.setLaneChangeMode(obs.ids[i], 0)
+                    v.changeSublane(obs.ids[i], float(-dd[i]))
+            if e.kind == "cut_in" and rec["actor"] in obs.ids and "step" not in rec:
+                i = obs.ids.index(rec["actor"])
+                if lead[i]:
+                    self._engage(rec, i, float(gap[i]), obs, k)
+        for actor, (decel, final) in self.braking.items():
+            if actor in obs.ids:
+                now = float(obs.along[obs.ids.index(actor)])
+                v.setSpeed(actor, max(now - decel * self.dt, final))
+
+
+def _move_ego(ego_id: str, target: np.ndarray, vel: np.ndarray, path, ego_len: float):
+    """Puts SUMO's ego at ``target`` (2,) [m] moving at ``vel`` (2,) [m/s]:
+    position, heading and speed."""
+    import libsumo
+
+    _, to_xy, heading_at = _frenet_fns()
+    s_head = float(heading_at(jnp.float32(target[0]), path))
+    # heading from the velocity; near standstill the lateral rounding of a stopped
+    # plan would swing it (and the front bumper SUMO places) sideways: damp it
+    theta = s_head + np.arctan2(vel[1], max(vel[0], 1.0))
+    centre = np.asarray(to_xy(jnp.asarray(target, jnp.float32), path), np.float64)
+    front = centre + np.array([np.cos(theta), np.sin(theta)]) * ego_len / 2
+    angle = float(np.degrees(np.pi / 2 - theta) % 360.0)
+    libsumo.vehicle.moveToXY(
+        ego_id, "", -1, float(front[0]), float(front[1]), angle=angle, keepRoute=2
+    )
+    libsumo.vehicle.setSpeed(ego_id, float(np.hypot(*vel)))
+
+
+def _measured_accel(seen: list[_Observation], obs: _Observation, dt: float) -> np.ndarray:
+    """(n,) each actor's change of speed over the last ``ACCEL_WINDOW`` steps
+    [m/s^2]; SUMO's per-step value for an actor seen for less long. SUMO's
+    own per-step acceleration carries its drivers' dawdling (-3 m/s^2 spikes
+    of cars that keep their speed)."""
+    if len(seen) <= ACCEL_WINDOW:
+        return obs.accel
+    earlier = seen[-1 - ACCEL_WINDOW]
+    then = dict(zip(earlier.ids, earlier.along, strict=True))
+    return np.asarray(
+        [
+            (obs.along[i] - then[a]) / (ACCEL_WINDOW * dt) if a in then else obs.accel[i]
+            for i, a in enumerate(obs.ids)
+        ],
+        np.float64,
+    )
+
+
+def lead_gaps(ego_sd, ego_size, sd, size) -> tuple[np.ndarray, np.ndarray]:
+    """``safety.leads`` on host arrays of any leading shape: (lead, gap)."""
+    valid = np.isfinite(sd[..., 0])
+    lead, gap = safety.leads(
+        jnp.asarray(np.nan_to_num(ego_sd), jnp.float32),
+        jnp.asarray(ego_size, jnp.float32),
+        jnp.asarray(np.nan_to_num(sd, nan=-1e6), jnp.float32),
+        jnp.asarray(size, jnp.float32),
+        jnp.asarray(valid),
+    )
+    return np.asarray(lead) & valid, np.asarray(gap, np.float64)
+
+
+def _conflict(obs: _Observation, ego_size, scenario: Scenario, cfg: PlannerConfig) -> bool:
+    """The ego overlaps an actor, or is inside a lead's safe distance (``safety``)."""
+    if not len(obs.sd):
+        return False
+    reach = (ego_size + obs.size) / 2
+    delta = obs.sd - obs.ego_sd
+    overlap = np.any((np.abs(delta[:, 0]) < reach[:, 0]) & (np.abs(delta[:, 1]) < reach[:, 1]))
+    lead, gap = lead_gaps(obs.ego_sd, ego_size, obs.sd, obs.size)
+    inside = np.asarray(
+        safety.inside(
+            jnp.asarray(gap, jnp.float32),
+            jnp.float32(obs.ego_speed),
+            jnp.asarray(obs.along, jnp.float32),
+            scenario.limits,
+            cfg.safety,
+        )
+    )
+    return bool(overlap or np.any(lead & inside))
+
+
+class SumoWorld:
+    """A ``control.World`` of the libsumo simulation loaded in this process,
+    the ego ``ego_id`` in it (``cosim.run`` loads it and subscribes).
+
+    Each step it records what it observed (``observations``, the commanded
+    positions, SUMO's collisions, whether the ego met a real conflict), and
+    applies the scripted ``events`` before SUMO's step.
+    """
+
+    def __init__(
+        self,
+        ego_id: str,
+        scenario: Scenario,
+        cfg: PlannerConfig,
+        predictor: predict.Predictor,
+        events: tuple[Event, ...],
+    ):
+        self.ego_id, self.scenario, self.cfg, self.predictor = ego_id, scenario, cfg, predictor
+        path = scenario.reference_path
+        self.path = path
+        self.path_end = float(np.asarray(path.s)[np.asarray(path.valid)][-1])
+        self.ego_size = np.asarray(scenario.ego_size, np.float64)
+        self.script = _Events(events, scenario, cfg.dt)
+        self.k = 0
+        self.ended = "duration"
+        self.obs = _observe(ego_id, path)  # subscriptions report at once
+        self.observations = [self.obs]
+        self.commanded = [self.obs.ego_sd]
+        self.collided: list[bool] = []
+        self.conflict: list[bool] = []
+
+    def _end(self, ego: np.ndarray) -> bool:
+        """The ego's horizon would run past the road's end, or SUMO dropped it."""
+        import libsumo
+
+        n, dt = self.cfg.horizon, self.cfg.dt
+        gone = self.ego_id not in libsumo.vehicle.getIDList()
+        if gone or ego[0] + ego[2] * n * dt > self.path_end:
+            self.ended = "end of road"
+            return True
+        return False
+
+    def scene(self, ego: np.ndarray, ego_accel: np.ndarray) -> Scenario | None:
+        if self._end(ego):
+            return None
+        o = self.obs
+        accel = _measured_accel(self.observations, o, self.cfg.dt)
+        return builders.scene_at(
+            self.scenario, ego, ego_accel, o.sd, o.along, accel, o.size, self.predictor
+        )
+
+    def advance(self, command: control.Command | None) -> bool:
+        """One SUMO step with the ego at ``command.target`` (None: SUMO drives it)."""
+        import libsumo
+
+        self.script.step(self.k, self.obs)
+        if command is not None:
+            _move_ego(self.ego_id, command.target, command.velocity, self.path, self.ego_size[0])
+        libsumo.simulationStep()
+        self.k += 1
+        self.collided.append(self.ego_id in libsumo.simulation.getCollidingVehiclesIDList())
+        if self.ego_id not in libsumo.vehicle.getIDList():
+            self.ended = "end of road"
+            return False
+        self.obs = _observe(self.ego_id, self.path)
+        self.observations.append(self.obs)
+        self.commanded.append(self.obs.ego_sd if command is None else command.target)
+        met = command is not None and _conflict(self.obs, self.ego_size, self.scenario, self.cfg)
+        self.conflict.append(met)
+        return True
+
+    def drive_itself(self, steps: int) -> None:
+        """SUMO drives its own ego (SL2015) for up to ``steps`` steps."""
+        for _ in range(steps):
+            o = self.obs
+            if self._end(np.array([*o.ego_sd, o.ego_speed, 0.0])) or not self.advance(None):
+                return
