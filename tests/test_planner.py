@@ -58,14 +58,15 @@ def test_deferred_weight_gradient_equals_autodiff(attention):
     # the public step, planner.loss_and_grad, is the same computation, compiled
     # as another program (the scenario an argument, not a constant): separately
     # compiled programs of one function round differently through the 50 chained
-    # steps, here by up to 2.6e-3 of a leaf's largest entry (plain autodiff, jit
+    # steps, seen up to 6.3e-3 of a leaf's largest entry (plain autodiff, jit
     # against eager; the safe distance's branches and square roots round more
-    # than the constant gap did), so the bound is 5e-3 of it; a wrong term would
-    # be O(1)
+    # than the constant gap did; the segment kernel in a worker that loaded
+    # programs from the persistent cache), so the bound is 1e-2 of it; a wrong
+    # term would be O(1)
     step_loss, step_grads = jax.jit(planner.loss_and_grad, static_argnums=2)(params, sc, cfg)
     np.testing.assert_allclose(step_loss, plain_loss, rtol=1e-6)
     for a, b in zip(jax.tree.leaves(step_grads), jax.tree.leaves(plain), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=5e-3 * float(jnp.max(jnp.abs(b))))
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-2 * float(jnp.max(jnp.abs(b))))
     # and the deferred path really took the weight matrices out of the scan
     probes = planner._probes(sc, cfg)
     assert {"w_in", "mlp0", "mlp1"} <= set(probes)

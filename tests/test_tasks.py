@@ -145,7 +145,8 @@ def _executed(task, d):
 def test_merge_in_closed_loop(merge):
     d = stgjax.drive(merge, SMALL, jax.random.key(0), execute=10, replan_iters=3)
     pos = np.asarray(d.positions)
-    assert pos.shape[0] == 211  # windows at k = 0, 10, ..., 200: 21 s driven
+    # a step at k needs the recording's k..k+50 (250 steps): k = 0..200
+    assert pos.shape[0] == 202
     assert np.asarray(d.feasible).all()
     assert not np.asarray(metrics.collisions(d.positions, _executed(merge, d))).any()
     assert np.all(np.abs(pos[:, 1]) <= 0.7 + 1e-3)  # stayed on the path's lane
@@ -161,7 +162,13 @@ def test_merge_in_closed_loop(merge):
 def test_exit_in_closed_loop(exit_ramp):
     d = stgjax.drive(exit_ramp, SMALL, jax.random.key(0), execute=10, replan_iters=3)
     pos = np.asarray(d.positions)
-    assert np.asarray(d.feasible).all()
+    # the ego starts 20.5 m (bumper gap) behind a lead 15.28 m/s fast, itself at
+    # 22.22 m/s: stopping behind the lead's worst case (8 m/s^2 to a stop) needs
+    # 22.22^2 / (2 (20.5 - 3.52 + 15.28^2 / 16)) = 7.8 m/s^2, more than the
+    # planner's 6: the fail-safe brakes first; no infeasible plan is executed
+    assert bool(d.failsafe[0]) and not bool(d.feasible[0])
+    assert np.asarray(d.feasible | d.failsafe).all()
+    assert np.asarray(d.feasible[~d.failsafe]).all() and int(np.sum(~d.failsafe)) >= 3
     executed = _executed(exit_ramp, d)
     assert not np.asarray(metrics.collisions(d.positions, executed)).any()
     assert np.all(np.abs(pos[:, 1]) <= 0.7 + 1e-3)
