@@ -86,7 +86,7 @@ def torch_params(params) -> dict:
 
 def make_objective(pr: dict, cfg):
     """objective(weights) -> the rollout's loss, a scalar tensor (U_total plus
-    the comfort term, as ``planner.rollout``'s loss in DTT)."""
+    the comfort term, as ``objective.rollout``'s loss in DTT)."""
     import torch
     import torch.nn.functional as F
 
@@ -289,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
     import flax.traverse_util
 
     import stgjax
-    from stgjax import planner
+    from stgjax import objective
 
     cfg = stgjax.PlannerConfig()
     o = cfg.optimiser
@@ -303,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     ratios = {"step_eager": [], "step_compiled": [], "plan": []}
     eager_s = []
     compile_s = None
-    vg = jax.jit(planner.loss_and_grad, static_argnums=2)  # one compile for every scenario
+    vg = jax.jit(objective.loss_and_grad, static_argnums=2)  # one compile for every scenario
     for i in range(args.n):
         sc = stgjax.index(batch, i).replace(meta=())
         params, _ = stgjax.init(sc, cfg, jax.random.key(0))

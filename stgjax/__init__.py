@@ -8,13 +8,24 @@ Public API (re-exports only)::
     m = stgjax.evaluate(plan.positions, scenario, cfg)
 """
 
-from stgjax import baselines, closed_loop, frenet, parallel, planner, potentials, scenarios
+from stgjax import (
+    baselines,
+    closed_loop,
+    control,
+    frenet,
+    objective,
+    parallel,
+    planner,
+    potentials,
+    scenarios,
+)
 from stgjax.builders import index, make_scenario, stack
 from stgjax.closed_loop import drive
 from stgjax.config import ModelConfig, OptimiserConfig, PlannerConfig, PotentialConfig, Tolerance
 from stgjax.metrics import evaluate
+from stgjax.objective import rollout
 from stgjax.parallel import plan_batch
-from stgjax.planner import init, plan, replan, rollout
+from stgjax.planner import init, plan, replan
 from stgjax.types import DTT, FSPS, Limits, Metrics, Plan, Scenario, Task
 
 __all__ = [
@@ -32,12 +43,14 @@ __all__ = [
     "Tolerance",
     "baselines",
     "closed_loop",
+    "control",
     "drive",
     "evaluate",
     "frenet",
     "index",
     "init",
     "make_scenario",
+    "objective",
     "parallel",
     "plan",
     "plan_batch",

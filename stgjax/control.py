@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stgjax import behavior, metrics, planner, safety
+from stgjax import behavior, checks, metrics, planner, safety
 from stgjax.config import PlannerConfig
 from stgjax.types import Scenario
 
@@ -94,17 +94,26 @@ def fail_safe_decel(scene: Scenario) -> jax.Array:
 
 
 def fail_safe(scene: Scenario, horizon: int, dt: float) -> jax.Array:
-    """(N+1, 2) brake in lane: the speed falls at ``fail_safe_decel`` to a stop,
-    the lateral speed to 0 at ``a_max_lat``; k = 0 the ego's start [m]."""
+    """(N+1, 2) brake in lane: the speed falls by ``fail_safe_decel`` * dt a
+    step to a stop, the lateral speed to 0 at ``a_max_lat``; k = 0 the ego's
+    start [m].
+
+    Positions are the running sum of the step speeds (s_k = s_{k-1} + v_k dt),
+    the discrete motion whose backward differences are the speeds
+    (``metrics.kinematics``): an ego that executes one step and derives its
+    speed from the positions has braked by the full a * dt. (The continuous
+    s0 + v0 t - a t^2 / 2 differences to v0 - a dt / 2 at the first step: a
+    fail-safe made anew every step from such a speed brakes at half the rate.)
+    """
     s0, d0, v0, vd0 = scene.ego
     a = fail_safe_decel(scene)
     a_lat = scene.limits.a_max_lat
-    t = jnp.arange(horizon + 1, dtype=jnp.float32) * dt
-    v0 = jnp.maximum(v0, 0.0)
-    tc = jnp.minimum(t, v0 / a)
-    s = s0 + v0 * tc - 0.5 * a * tc**2
-    tl = jnp.minimum(t, jnp.abs(vd0) / a_lat)
-    d = d0 + vd0 * tl - 0.5 * jnp.sign(vd0) * a_lat * tl**2
+    k = jnp.arange(1, horizon + 1, dtype=jnp.float32) * dt
+    v = jnp.maximum(jnp.maximum(v0, 0.0) - a * k, 0.0)
+    vd = jnp.sign(vd0) * jnp.maximum(jnp.abs(vd0) - a_lat * k, 0.0)
+    zero = jnp.zeros((1,), jnp.float32)
+    s = s0 + jnp.concatenate([zero, jnp.cumsum(v) * dt])
+    d = d0 + jnp.concatenate([zero, jnp.cumsum(vd) * dt])
     return jnp.stack([s, d], -1)
 
 
@@ -238,7 +247,7 @@ class Controller:
 
     def init(self, key: jax.Array | int | None = None) -> State:
         """The state before the first step; ``key`` seeds STG's plans from scratch."""
-        return State(key=planner.default_key(key))
+        return State(key=checks.default_key(key))
 
     def _plan(self, state: State, scene: Scenario) -> tuple[State, jax.Array, jax.Array, bool]:
         """A plan from the planner: (state with its attention, (N+1, 2)

@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stgjax import control, planner, predict, safety
+from stgjax import checks, control, predict, safety
 from stgjax.config import PlannerConfig
 from stgjax.scenarios import generate, networks, simulate
 from stgjax.sumo_world import DEFAULT_PREDICTOR, Event, SumoWorld, lead_gaps
@@ -189,7 +189,6 @@ def run(
     """
     import libsumo
     import sumolib
-    from libsumo import constants as c
 
     cfg = PlannerConfig() if cfg is None else cfg
     cc = CosimConfig() if cc is None else cc
@@ -197,7 +196,7 @@ def run(
         raise ValueError(f"planner={planner_name!r}: use 'STG', 'MFP', 'SL2015' or a function")
     if not all(isinstance(e, Event) for e in events):
         raise ValueError("events must be a tuple of stgjax.cosim.Event")
-    planner.check_inputs(scenario, cfg, batched=False)
+    checks.check_inputs(scenario, cfg, batched=False)
     meta = _origin(scenario)
     if cc.execute > cfg.horizon:
         raise ValueError(f"CosimConfig.execute={cc.execute} exceeds the horizon {cfg.horizon}")
@@ -233,24 +232,13 @@ def run(
                     f"ego_id={ego_id!r} is not in the simulation at t0={meta['t0']} s: the "
                     "scenario's meta does not match its SUMO run"
                 )
-            v = libsumo.vehicle
-            variables = [
-                c.VAR_POSITION,
-                c.VAR_SPEED,
-                c.VAR_ACCELERATION,
-                c.VAR_ANGLE,
-                c.VAR_LENGTH,
-                c.VAR_WIDTH,
-            ]
-            v.subscribeContext(ego_id, c.CMD_GET_VEHICLE_VARIABLE, cc.around, variables)
-            v.subscribe(ego_id, variables)
-            world = SumoWorld(ego_id, scenario, cfg, predictor, events)
+            world = SumoWorld(ego_id, scenario, cfg, predictor, events, cc.around)
             if controller is None:
                 world.drive_itself(steps)
                 trace = None
             else:
-                v.setSpeedMode(ego_id, 0)
-                v.setLaneChangeMode(ego_id, 0)
+                libsumo.vehicle.setSpeedMode(ego_id, 0)
+                libsumo.vehicle.setLaneChangeMode(ego_id, 0)
                 o = world.obs
                 start = np.array([o.ego_sd[0], o.ego_sd[1], o.ego_speed, 0.0])
                 trace = control.run(world, controller, start, scenario.ego_accel, steps, key)

@@ -26,25 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from stgjax import atomic
+from stgjax.cosim_report import PLANNERS, markdown, stress_markdown, summarize
 
-PLANNERS = ("STG", "MFP", "SL2015")
-COLUMNS = (  # (metric, header, digits); nuPlan's name in brackets where it means the same
-    ("collision_sumo", "collisions (SUMO)", None),
-    ("collision", "collisions (rectangles) [no_ego_at_fault_collisions]", None),
-    ("ttc_min", "min TTC [s]", 2),
-    ("time_ttc_below_1_5_s", "time TTC < 1.5 s [s] [time_to_collision_within_bound]", 2),
-    ("time_in_safety_gap", "time inside a lead's safe distance [s]", 2),
-    ("progress", "progress [m] [ego_progress_along_expert_route]", 1),
-    ("discomfort", "discomfort [m/s³]", 2),
-    ("max_accel_long", "max accel long [m/s²] [ego_is_comfortable]", 2),
-    ("max_jerk", "max jerk [m/s³]", 1),
-    ("lane_offset", "lane offset [m]", 2),
-    ("lane_changes", "lane changes", 1),
-    ("fallbacks", "fallback plans", 1),
-    ("failsafes", "fail-safe replans", 1),
-    ("emergency_steps", "emergency steps", 1),
-    ("conflicts", "prediction conflicts", 1),
-)
 STRESS = ("brake", "cut_in")
 STRESS_AT = 5.0  # s into the run: the events are armed from then on
 
@@ -141,200 +124,28 @@ def long_enough(batch, duration: float, horizon_s: float = 5.0) -> list[int]:
     return np.flatnonzero(ahead >= need).tolist()
 
 
-def summarize(results: list[dict]) -> dict:
-    """Per density and planner: runs, failed runs, medians (collision counts summed)."""
-    table: dict = {}
-    for r in results:
-        row = table.setdefault(r["density"], {}).setdefault(r["planner"], {"runs": 0, "errors": 0})
-        row["runs"] += 1
-        if r.get("error"):
-            row["errors"] += 1
-    for density, per in table.items():
-        for planner, row in per.items():
-            ok = [
-                r for r in results
-                if r["density"] == density and r["planner"] == planner and not r.get("error")
-            ]  # fmt: skip
-            for metric, _, _ in COLUMNS:
-                values = np.asarray([r[metric] for r in ok], float)
-                if metric.startswith("collision"):
-                    row[metric] = int(values.sum())
-                else:
-                    row[metric] = float(np.median(values)) if values.size else None
-            row["driven_s"] = float(np.median([r["driven_s"] for r in ok])) if ok else None
-    return table
-
-
-def markdown(summary: dict, header: str) -> str:
-    cols = " | ".join(h for _, h, _ in COLUMNS)
-    lines = [header, "", f"| density | planner | runs | driven [s] | {cols} |",
-             "|" + "---|" * (4 + len(COLUMNS))]  # fmt: skip
-    for density, per in summary.items():
-        for planner in PLANNERS:
-            row = per.get(planner)
-            if row is None:
-                continue
-            cells = []
-            for metric, _, digits in COLUMNS:
-                x = row.get(metric)
-                cells.append(
-                    "-" if x is None else (f"{x}" if digits is None else f"{x:.{digits}f}")
-                )
-            runs = f"{row['runs'] - row['errors']}/{row['runs']}"
-            driven = "-" if row.get("driven_s") is None else f"{row['driven_s']:.1f}"
-            lines.append(
-                f"| {density} | {planner} | {runs} | {driven} | " + " | ".join(cells) + " |"
-            )
-    return "\n".join(lines) + "\n"
-
-
-def stress_markdown(results: list[dict]) -> str:
-    """Per density, event and planner: the events that engaged, the collisions
-    (SUMO or rectangles), those in events that braking at the emergency
-    deceleration from the event avoids, median min TTC and emergency steps."""
-    lines = [
-        "| density | event | planner | engaged | avoidable | collisions | in avoidable "
-        "| min TTC [s] | emergency steps | fail-safe replans |",
-        "|" + "---|" * 10,
-    ]
-    keys = sorted({(r["density"], r["stress"]) for r in results if r.get("stress")})
-    for density, kind in keys:
-        for planner in PLANNERS:
-            rows = [r for r in results if r["density"] == density and r.get("stress") == kind
-                    and r["planner"] == planner and not r.get("error")]  # fmt: skip
-            engaged = [r for r in rows if r["events"] and r["events"][0].get("step") is not None]
-            hit = [r for r in engaged if r["collision"] or r["collision_sumo"]]
-            avoidable = [r for r in engaged if r["events"][0].get("avoidable")]
-            hit_avoidable = [r for r in hit if r["events"][0].get("avoidable")]
-            med = lambda m, rs=engaged: (  # noqa: E731
-                f"{np.median([r[m] for r in rs]):.2f}" if rs else "-"
-            )
-            lines.append(
-                f"| {density} | {kind} | {planner} | {len(engaged)}/{len(rows)} | "
-                f"{len(avoidable)} | {len(hit)} | {len(hit_avoidable)} | {med('ttc_min')} | "
-                f"{med('emergency_steps')} | {med('failsafes')} |"
-            )
-    return "\n".join(lines) + "\n"
-
-
-def animate(result: dict, scenario, path: Path, every: int = 2) -> Path:
-    """A GIF of one run in Cartesian coordinates: the ego (blue) and the actors
-    (grey) as rectangles, the ego's lead (red outline) with its gap and safe
-    distance, the plan executed from the last replan (blue line, red when the
-    fail-safe drove), the actors' predictions of that replan (dotted), and
-    below it the ego's speed over the run."""
-    import jax.numpy as jnp
-    import matplotlib.pyplot as plt
-    from matplotlib.animation import FuncAnimation, PillowWriter
-    from matplotlib.patches import Rectangle
-
-    from stgjax import frenet, safety
-
-    traj = result["trajectory"]
-    as_float = lambda x: np.asarray(x, dtype=float)  # noqa: E731  (None -> nan)
-    pos, actors = as_float(traj["positions"]), as_float(traj["actors"])
-    size = as_float(traj["actor_size"]).reshape(-1, 2)
-    speed, actor_speed = as_float(traj["ego_speed"]), as_float(traj["actor_speed"])
-    replans, plans = np.asarray(traj["replans"], int), as_float(traj["plans"])
-    predicted, failsafe = as_float(traj["predicted"]), np.asarray(traj["failsafe"], bool)
-    path_ = scenario.reference_path
-    to_xy = lambda sd: np.asarray(frenet.to_cartesian(jnp.asarray(sd, jnp.float32), path_))  # noqa: E731
-    ego_xy = to_xy(pos)
-    ego_size = np.asarray(scenario.ego_size, float)
-    lead, gap = (np.zeros(actors.shape[:2], bool), np.zeros(actors.shape[:2]))
-    if actors.shape[1]:
-        valid = np.isfinite(actors[..., 0])
-        lead, gap = safety.leads(
-            jnp.asarray(pos, jnp.float32), jnp.asarray(ego_size, jnp.float32),
-            jnp.asarray(np.nan_to_num(actors, nan=-1e6), jnp.float32),
-            jnp.asarray(size, jnp.float32), jnp.asarray(valid),
-        )  # fmt: skip
-        lead, gap = np.asarray(lead) & valid, np.asarray(gap, float)
-    fig, (ax, ax_v) = plt.subplots(
-        2, 1, figsize=(9, 4.2), height_ratios=(2.2, 1), layout="constrained"
-    )
-    centres = np.asarray(scenario.lane_centers)[np.asarray(scenario.lane_valid)]
-    half = float(scenario.lane_width) / 2
-    t = np.arange(len(pos)) * 0.1
-    ax_v.plot(t, speed * 3.6, color="tab:blue", lw=1.2, label="ego")
-    ax_v.set_xlabel("time [s]")
-    ax_v.set_ylabel("speed [km/h]")
-    ax_v.grid(alpha=0.3)
-    cursor = ax_v.axvline(0.0, color="k", lw=0.8)
-
-    def frame(k):
-        ax.clear()
-        x0 = ego_xy[k, 0]
-        edges = []
-        for c in (*(centres - half), centres.max() + half):
-            line = to_xy(np.stack([np.linspace(pos[k, 0] - 80, pos[k, 0] + 100, 2),
-                                   np.full(2, c)], -1))  # fmt: skip
-            ax.plot(line[:, 0], line[:, 1], color="0.6", lw=0.8)
-            edges.append(line[:, 1])
-        r = int(np.searchsorted(replans, k, side="right")) - 1
-        if r >= 0 and plans.size:
-            plan_xy = to_xy(plans[r])
-            label = "fail-safe (braking)" if failsafe[r] else "plan"
-            ax.plot(plan_xy[:, 0], plan_xy[:, 1], color="tab:red" if failsafe[r] else "tab:blue",
-                    lw=1.2, label=label)  # fmt: skip
-            if predicted.size:
-                for a in range(predicted.shape[2]):
-                    p = predicted[r, :, a]
-                    if np.isfinite(p[:, 0]).any():
-                        pxy = to_xy(np.nan_to_num(p))
-                        ax.plot(pxy[:, 0], pxy[:, 1], ":", color="0.3", lw=0.8,
-                                label="prediction" if a == 0 else None)  # fmt: skip
-        ax.add_patch(Rectangle(ego_xy[k] - ego_size / 2, *ego_size, color="tab:blue",
-                               label="ego"))  # fmt: skip
-        ok = np.isfinite(actors[k, :, 0])
-        i_lead = int(np.argmin(np.where(lead[k], gap[k], np.inf))) if lead[k].any() else None
-        if ok.any():
-            xy = to_xy(np.nan_to_num(actors[k]))
-            for a in np.flatnonzero(ok):
-                ax.add_patch(Rectangle(xy[a] - size[a] / 2, size[a, 0], size[a, 1], color="0.5",
-                                       ec="tab:red" if a == i_lead else None, lw=1.5))  # fmt: skip
-        text = f"t = {k * 0.1:.1f} s, ego {speed[k] * 3.6:.0f} km/h"
-        if i_lead is not None:
-            need = float(safety.safe_distance(speed[k], actor_speed[k, i_lead], scenario.limits))
-            text += f"; lead gap {gap[k, i_lead]:.1f} m (safe distance {need:.1f} m)"
-        ax.set_title(f"{result['planner']} in closed loop, {result['density']} "
-                     f"#{result['index']}: {text}", fontsize=9)  # fmt: skip
-        ax.set_xlim(x0 - 60, x0 + 100)
-        ax.set_ylim(np.min(edges) - 1.5, np.max(edges) + 3.5)  # the road, room for the legend
-        ax.set_aspect(2.0)
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m] (stretched x2)")
-        ax.legend(loc="upper left", fontsize=7, ncol=4)
-        cursor.set_xdata([k * 0.1, k * 0.1])
-
-    anim = FuncAnimation(fig, frame, frames=range(0, len(pos), every))
-    with atomic.replacing(path) as tmp:
-        anim.save(tmp, writer=PillowWriter(fps=10))
-    plt.close(fig)
-    return path
-
-
-def benchmark(args: argparse.Namespace) -> dict:
-    """Runs every job (resuming from OUT/runs), then writes the report."""
+def _jobs(args: argparse.Namespace, densities: list[str]) -> list[Job]:
+    """Every run of the benchmark; SUMO recordings are made here first (the
+    workers read the cache)."""
     import stgjax
-    from stgjax import viz
 
-    out = Path(args.out)
-    t_start = time.perf_counter()
-    densities = [d.strip() for d in args.densities.split(",") if d.strip()]
     picked = {}
-    for d in densities:  # SUMO recordings first, in this process: workers read the cache
+    for d in densities:
         pool = stgjax.scenarios.traffic(d, args.pool, seed=args.seed, cache_path=args.cache)
         picked[d] = long_enough(pool, args.duration)[: args.n]
         if len(picked[d]) < args.n:
             print(f"{d}: only {len(picked[d])} of {args.pool} scenarios have road for the run")
     kinds = STRESS if args.stress else (None,)
-    jobs = [
+    return [
         Job(d, i, p, args.seed, args.pool, args.duration, args.execute, args.replan_iters,
             args.cache, kind)
         for d in densities for i in picked[d] for kind in kinds for p in PLANNERS
     ]  # fmt: skip
-    done: dict[str, dict] = {}
+
+
+def _finished(jobs: list[Job], out: Path) -> dict[str, dict]:
+    """The runs of ``jobs`` that an earlier invocation wrote to OUT/runs."""
+    done = {}
     for j in jobs:
         f = out / "runs" / f"{j.name}.json"
         if f.exists():
@@ -343,20 +154,21 @@ def benchmark(args: argparse.Namespace) -> dict:
             except json.JSONDecodeError:
                 continue
             if all(stored.get(k) == v for k, v in dataclasses.asdict(j).items()):
-                done[j.name] = stored  # the same job, finished by an earlier invocation
+                done[j.name] = stored
+    return done
+
+
+def _run_all(jobs, done, animated, args, out, t_start) -> list[dict]:
+    """Runs the jobs not ``done`` in worker processes; a pool whose worker died
+    is restarted once, and a run still missing is reported, not lost."""
     todo = [j for j in jobs if j.name not in done]
     print(
         f"{len(jobs)} runs ({len(done)} already in {out / 'runs'}), {args.workers} workers",
         flush=True,
     )
-    animated = {  # the first STG run per density (its first stress event with --stress)
-        d: next(j.name for j in jobs if j.density == d and j.planner == "STG")
-        for d in densities
-        if picked[d]
-    }
     ctx = multiprocessing.get_context("spawn")
     tries = 0
-    while todo and tries < 2:  # a worker that dies takes its pool down: start another once
+    while todo and tries < 2:
         tries += 1
         try:
             with cf.ProcessPoolExecutor(
@@ -378,9 +190,52 @@ def benchmark(args: argparse.Namespace) -> dict:
         except cf.process.BrokenProcessPool as err:
             print(f"a worker died ({err}); restarting the pool for the remaining runs", flush=True)
         todo = [j for j in jobs if j.name not in done]
-    for j in todo:  # still missing after a restart: reported, not lost silently
+    for j in todo:
         done[j.name] = dict(dataclasses.asdict(j), error="the worker running it died")
-    results = [done[j.name] for j in jobs]
+    return [done[j.name] for j in jobs]
+
+
+def _figures(results, named, animated, densities, args, out) -> None:
+    """Box plots of the scores and a GIF of each animated run."""
+    import stgjax
+    from stgjax import viz
+
+    values = {
+        d: {
+            p: {
+                m: np.asarray([r[m] for r in results if r["density"] == d
+                               and r["planner"] == p and not r.get("error")], float)
+                for m in ("progress", "discomfort", "time_in_safety_gap")
+            }
+            for p in PLANNERS
+        }
+        for d in densities
+    }  # fmt: skip
+    metrics = (
+        ("progress", "Progress [m]"),
+        ("discomfort", "Discomfort [m/s³]"),
+        ("time_in_safety_gap", "Time inside a lead's safe distance [s]"),
+    )
+    viz.save(viz.box_plots(values, metrics=metrics), out / "closed_loop_boxplots.png")
+    for d, name in animated.items():
+        r = named.get(name)
+        if r and not r.get("error") and "trajectory" in r:
+            batch = stgjax.scenarios.traffic(d, args.pool, seed=args.seed, cache_path=args.cache)
+            tail = f"_{r['stress']}" if r.get("stress") else ""
+            viz.animate_run(r, stgjax.index(batch, r["index"]), out / f"closed_loop_{d}{tail}.gif")
+
+
+def benchmark(args: argparse.Namespace) -> dict:
+    """Runs every job (resuming from OUT/runs), then writes the report."""
+    out = Path(args.out)
+    t_start = time.perf_counter()
+    densities = [d.strip() for d in args.densities.split(",") if d.strip()]
+    jobs = _jobs(args, densities)
+    animated = {}  # the first STG run per density (its first stress event with --stress)
+    for j in jobs:
+        if j.planner == "STG":
+            animated.setdefault(j.density, j.name)
+    results = _run_all(jobs, _finished(jobs, out), animated, args, out, t_start)
     summary = summarize(results)
     wall = time.perf_counter() - t_start
     header = (
@@ -403,36 +258,8 @@ def benchmark(args: argparse.Namespace) -> dict:
     report = {"config": vars(args), "wall_s": wall, "summary": summary, "runs": slim}
     atomic.write_text(out / "closed_loop.json", json.dumps(report, indent=1))
     if not args.no_figures:
-        values = {
-            d: {
-                p: {
-                    m: np.asarray([r[m] for r in results if r["density"] == d
-                                   and r["planner"] == p and not r.get("error")], float)
-                    for m in ("progress", "discomfort", "time_in_safety_gap")
-                }
-                for p in PLANNERS
-            }
-            for d in densities
-        }  # fmt: skip
-        viz.save(
-            viz.box_plots(
-                values,
-                metrics=(
-                    ("progress", "Progress [m]"),
-                    ("discomfort", "Discomfort [m/s³]"),
-                    ("time_in_safety_gap", "Time inside a lead's safe distance [s]"),
-                ),
-            ),
-            out / "closed_loop_boxplots.png",
-        )
-        for d, name in animated.items():
-            r = done.get(name)
-            if r and not r.get("error") and "trajectory" in r:
-                batch = stgjax.scenarios.traffic(
-                    d, args.pool, seed=args.seed, cache_path=args.cache
-                )
-                tail = f"_{r['stress']}" if r.get("stress") else ""
-                animate(r, stgjax.index(batch, r["index"]), out / f"closed_loop_{d}{tail}.gif")
+        named = {j.name: r for j, r in zip(jobs, results, strict=True)}
+        _figures(results, named, animated, densities, args, out)
     print(text)
     print(
         f"wrote {out / 'closed_loop.md'}, {out / 'closed_loop.json'} and the figures; {wall:.0f} s"

@@ -22,7 +22,7 @@ zeroed, so empty actor slots contribute nothing.
 
 Every weight matrix is applied through ``matmul``, which lets the planner
 take the weights' gradients after the rollout's scan, one matmul each
-(``planner.value_and_grad``), instead of at every step inside it.
+(``objective.value_and_grad``), instead of at every step inside it.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ LEAKY_SLOPE = 0.2
 def matmul(module: nn.Module, name: str, x: jax.Array, w: jax.Array) -> jax.Array:
     """``x @ w`` for the parameter ``w`` named ``name`` of ``module``.
 
-    With a ``perturbations`` collection (``planner.rollout(..., probes=...)``:
+    With a ``perturbations`` collection (``objective.rollout(..., probes=...)``:
     the deferred weight gradient), ``w`` is held constant here, ``x`` is sown
     into ``intermediates`` and a zero perturbation is added to the product,
     all three under the parameter's own path. The perturbation's gradient is

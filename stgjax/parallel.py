@@ -18,7 +18,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from stgjax import planner
+from stgjax import checks, planner
 from stgjax.config import PlannerConfig
 from stgjax.planner import Mode
 from stgjax.types import Plan, Scenario
@@ -79,7 +79,7 @@ def plan_batch(
     cfg = PlannerConfig() if cfg is None else cfg
     if mode not in ("map", "vmap"):
         raise ValueError(f"mode={mode!r}: use 'map' or 'vmap'")
-    planner.check_inputs(scenarios, cfg, batched=True)
+    checks.check_inputs(scenarios, cfg, batched=True)
     if scenarios.ego.shape[0] == 0:
         raise ValueError("plan_batch got an empty batch (scenarios.ego.shape[0] == 0)")
     fn, args, finish = prepare(scenarios, cfg, key, devices, mode)
@@ -100,7 +100,7 @@ def prepare(
     """
     n = scenarios.ego.shape[0]
     batch = scenarios.replace(meta=())
-    data = planner.key_data(key)
+    data = checks.key_data(key)
     numbers = planner.per_scenario(cfg, n)
     static = planner.split(cfg)[0]
     if jax.process_count() == 1:

@@ -1,11 +1,10 @@
-"""The online STG planner: rollout, online optimisation, one scenario's plan.
+"""The online STG planner: the online optimisation, one scenario's plan.
 
-``rollout`` unrolls the network over the horizon with ``lax.scan`` (behavioural
-layer -> virtual nodes -> graph -> network -> next state); the loss is U_total
-(eq. 21) of that rollout, plus a comfort term (``PlannerConfig.comfort``).
-``plan`` optimises the network's weights for one scenario with up to K optax
-steps inside one jit-compiled function (a ``while_loop`` that stops once the
-objective has converged) and returns the best feasible iterate.
+What it minimises, the rollout of the network and its loss, is
+``stgjax.objective``'s. ``plan`` optimises the network's weights for one
+scenario with up to K optax steps inside one jit-compiled function (a
+``while_loop`` that stops once the objective has converged) and returns the
+best feasible iterate.
 ``plan_scenario`` is that function traceable; ``parallel.plan_batch`` runs it
 over a batch and ``closed_loop.drive`` in receding horizon.
 
@@ -26,218 +25,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from stgjax import behavior, graph, metrics, potentials
+from stgjax import checks, metrics, objective
 from stgjax.config import PlannerConfig
 from stgjax.model import STGNet
-from stgjax.types import FSPS, Plan, Scenario
+from stgjax.types import Plan, Scenario
 
 Mode = Literal["map", "vmap"]  # a batch per device: lax.map (CPU) or vmap (accelerators)
-
-
-@flax.struct.dataclass
-class Rollout:
-    """One unrolled horizon.
-
-    Attributes:
-      positions: (N+1, 2) [m]; u_o, u_v: (N,) per-step potentials;
-      jerk: (N, 2) [m/s^3]; attention: (N, A); u_total: () eq. (21);
-      loss: () the optimised objective: U_total, plus the comfort term
-      ``cfg.comfort`` * sum_k |J_k|^2, plus in FSPS ``cfg.path_weight`` *
-      sum_k d_k^2 (the offset from the path to follow).
-    """
-
-    positions: jax.Array
-    u_o: jax.Array
-    u_v: jax.Array
-    jerk: jax.Array
-    attention: jax.Array
-    u_total: jax.Array
-    loss: jax.Array
-
-
-def check_inputs(scenario: Scenario, cfg: PlannerConfig, batched: bool) -> None:
-    """Host-side checks of a planner call, before anything is traced: the
-    config's type, the scenario's type, horizon, batch axis and (for concrete
-    arrays) ``Scenario.validate()``.
-
-    Raises:
-      ValueError: naming the field at fault and the fix.
-    """
-    _check_config(cfg)
-    _check_scenario(scenario, cfg, batched)
-
-
-def _check_config(cfg: PlannerConfig) -> None:
-    if not isinstance(cfg, PlannerConfig):
-        raise ValueError(f"cfg must be a stgjax.PlannerConfig, got {type(cfg).__name__}")
-
-
-def _check_scenario(scenario: Scenario, cfg: PlannerConfig, batched: bool) -> None:
-    if not isinstance(scenario, Scenario):
-        raise ValueError(f"scenario must be a stgjax.Scenario, got {type(scenario).__name__}")
-    if scenario.horizon != cfg.horizon:
-        raise ValueError(
-            f"scenario covers {scenario.horizon} steps but PlannerConfig.horizon="
-            f"{cfg.horizon}: record the scenario for the config's horizon"
-        )
-    if (scenario.ego.ndim == 2) != batched:
-        want = "a batch (leading axis)" if batched else "one scenario (no leading axis)"
-        raise ValueError(f"scenario.ego has shape {scenario.ego.shape}; expected {want}")
-    if not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(scenario)):
-        scenario.validate()
-        dt = np.asarray(scenario.dt)
-        if not np.allclose(dt, cfg.dt, rtol=1e-6):
-            raise ValueError(
-                f"Scenario.dt={dt.ravel()[0]:g} s but PlannerConfig.dt={cfg.dt:g} s: plan with "
-                "PlannerConfig(dt=scenario.dt) or record the scenario at the config's step"
-            )
-
-
-def actor_order(scenario: Scenario) -> jax.Array:
-    """(A,) int32, the canonical order of the actor slots: actors present at
-    some step first, by the step they appear, then by (s, d) there; empty
-    slots last. Sorting by it makes a plan independent of how the slots were
-    filled (float32 sums over actors then run in one order)."""
-    valid = scenario.actor_valid
-    first = jnp.argmax(valid, axis=0)
-    where = scenario.actors[first, jnp.arange(scenario.max_actors)]
-    return jnp.lexsort((where[:, 1], where[:, 0], first, ~valid.any(axis=0)))
-
-
-def _shift(scenario: Scenario) -> tuple[Scenario, jax.Array]:
-    """The planner's frame: the origin of s at the ego (paper §II-B; float32
-    keeps precision) and the actor slots in ``actor_order``."""
-    s0 = scenario.ego[0]
-    order = actor_order(scenario)
-    shifted = scenario.replace(
-        ego=scenario.ego.at[0].set(0.0),
-        actors=scenario.actors[:, order].at[..., 0].add(-s0),
-        actor_speed=scenario.actor_speed[:, order],
-        actor_valid=scenario.actor_valid[:, order],
-        actor_size=scenario.actor_size[order],
-        sl2015=scenario.sl2015.at[:, 0].add(-s0),
-    )
-    return shifted, s0
-
-
-@jax.named_scope("rollout")
-def rollout(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Rollout:
-    """Unrolls the network over N steps from the scenario's ego state.
-
-    Args:
-      params: STGNet weights.
-      scenario: one scenario (s measured from the ego is fine and precise).
-      cfg: static configuration.
-
-    Returns:
-      The ``Rollout``: positions k = 0..N, U_o and U_v of k = 1..N, attention,
-      and loss = sum(U_o + U_v) (eq. 21).
-    """
-    return _rollout(params, scenario, cfg, None)[0]
-
-
-def _rollout(
-    params: Any, scenario: Scenario, cfg: PlannerConfig, probes: Any | None
-) -> tuple[Rollout, Any]:
-    """``rollout``; with ``probes`` (``_probes``: one zero perturbation per
-    weight matrix and step) also the inputs of every weight matrix, (N, ...)
-    per matrix, for ``value_and_grad``'s deferred weight gradient (None
-    without)."""
-    net = STGNet(cfg.model)
-    reach_s = potentials.reach(scenario)
-
-    def step(state, xs):
-        act, spd, val, act_next, val_next, probe = xs
-        c = behavior.constraints_at(
-            state[:2], act, spd, val, scenario, ego_speed=state[2], rule=cfg.safety
-        )
-        v_s, v_d = graph.virtual_nodes(state, c, scenario, cfg)
-        g = graph.build_graph(state[:4], act_next, val_next, v_s, v_d, cfg.dt)
-        if probe is None:
-            (y, attention), sown = net.apply(params, g, v_s, v_d), None
-        else:
-            variables = {**params, "perturbations": probe}
-            (y, attention), written = net.apply(variables, g, v_s, v_d, mutable="intermediates")
-            sown = written["intermediates"]
-        vel = (y - state[:2]) / cfg.dt
-        acc = (vel - state[2:4]) / cfg.dt
-        _, s_dot_max = behavior.speed_window(c, scenario.task)
-        u_o, u_v = potentials.step_potentials(
-            y, vel[0], s_dot_max, act_next, val_next, reach_s, cfg.potential
-        )
-        jerk = (acc - state[4:]) / cfg.dt
-        return jnp.concatenate([y, vel, acc]), (y, u_o, u_v, jerk, attention, sown)
-
-    xs = (
-        scenario.actors[:-1],
-        scenario.actor_speed[:-1],
-        scenario.actor_valid[:-1],
-        scenario.actors[1:],
-        scenario.actor_valid[1:],
-        probes,
-    )
-    state0 = jnp.concatenate([scenario.ego, scenario.ego_accel])
-    _, (ys, u_o, u_v, jerk, attention, sown) = jax.lax.scan(step, state0, xs)
-    positions = jnp.concatenate([scenario.ego[None, :2], ys])
-    u_total = jnp.sum(u_o + u_v)
-    # FSPS follows a path: its lateral offset from the path costs path_weight d^2
-    off_path = jnp.where(scenario.task == FSPS, jnp.sum(ys[:, 1] ** 2), 0.0)
-    loss = u_total + cfg.comfort * jnp.sum(jerk**2) + cfg.path_weight * off_path
-    return Rollout(positions, u_o, u_v, jerk, attention, u_total, loss), sown
-
-
-def _probes(scenario: Scenario, cfg: PlannerConfig) -> Any:
-    """Zero perturbations of every weight matrix's product, (N, ...) each
-    (``model.matmul``): ``init(..., mutable=True)`` creates them with the
-    product's shape."""
-    shapes = jax.eval_shape(
-        lambda: STGNet(cfg.model).init(
-            jax.random.key(0), *_first_graph(scenario, cfg), mutable=True
-        )
-    ).get("perturbations", {})
-    n = cfg.horizon
-    return jax.tree.map(lambda x: jnp.zeros((n, *x.shape), x.dtype), shapes)
-
-
-def value_and_grad(
-    objective: Any, params: Any, scenario: Scenario, cfg: PlannerConfig
-) -> tuple[tuple[jax.Array, Any], Any]:
-    """``jax.value_and_grad(objective, has_aux=True)(params)`` for an
-    ``objective(params, probes) -> (loss, aux)`` that rolls out with
-    ``_rollout(params, ..., probes)`` and returns its sown inputs as
-    ``aux[1]``.
-
-    Each weight matrix's gradient is deferred (``model.matmul``): the scan's
-    backward yields dL/d(x_k @ W) per step, and dL/dW = sum_k x_k^T dL/d(x_k
-    @ W) is one (D_in, N rows) x (N rows, D_out) matmul after it, instead of
-    an outer product and an accumulation into a carried gradient at every
-    step. Equal to plain autodiff up to float rounding (tested).
-    """
-    probes = _probes(scenario, cfg)
-    (loss, aux), (grads, g_probes) = jax.value_and_grad(objective, argnums=(0, 1), has_aux=True)(
-        params, probes
-    )
-    flat = flax.traverse_util.flatten_dict(grads["params"])
-    sown = flax.traverse_util.flatten_dict(aux[1])
-    for path, g in flax.traverse_util.flatten_dict(g_probes).items():
-        x = sown[path]
-        flat[path] = flat[path] + x.reshape(-1, x.shape[-1]).T @ g.reshape(-1, g.shape[-1])
-    return (loss, aux), {**grads, "params": flax.traverse_util.unflatten_dict(flat)}
-
-
-def loss_and_grad(params: Any, scenario: Scenario, cfg: PlannerConfig) -> tuple[jax.Array, Any]:
-    """(loss, dloss/dparams) of one optimiser step: the rollout's objective
-    (``Rollout.loss``) from ``scenario`` with s measured from the ego, as
-    ``plan`` optimises it, through ``value_and_grad``. Traceable; jit it.
-    """
-    shifted, _ = _shift(scenario)
-
-    def objective(p, probes):
-        out, sown = _rollout(p, shifted, cfg, probes)
-        return out.loss, (None, sown)
-
-    (loss, _), grads = value_and_grad(objective, params, shifted, cfg)
-    return loss, grads
 
 
 def optimiser(cfg: PlannerConfig, eps_root: float = 0.0) -> optax.GradientTransformation:
@@ -259,28 +52,10 @@ def _neutral(params: Any, on: jax.Array | bool) -> Any:
     return {**params, "params": {**params["params"], "mlp1": head}}
 
 
-def _first_graph(scenario: Scenario, cfg: PlannerConfig) -> tuple[Any, jax.Array, jax.Array]:
-    """(G_0, V_s, V_d) of the scenario's first step: the network's input shapes."""
-    shifted, _ = _shift(scenario)
-    state = shifted.ego
-    c = behavior.constraints_at(
-        state[:2],
-        shifted.actors[0],
-        shifted.actor_speed[0],
-        shifted.actor_valid[0],
-        shifted,
-        ego_speed=state[2],
-        rule=cfg.safety,
-    )
-    v_s, v_d = graph.virtual_nodes(state, c, shifted, cfg)
-    g = graph.build_graph(state, shifted.actors[1], shifted.actor_valid[1], v_s, v_d, cfg.dt)
-    return g, v_s, v_d
-
-
 def _init(
     scenario: Scenario, cfg: PlannerConfig, key: jax.Array, neutral: jax.Array | bool = False
 ) -> tuple[Any, Any]:
-    variables = STGNet(cfg.model).init(key, *_first_graph(scenario, cfg))
+    variables = STGNet(cfg.model).init(key, *objective.first_graph(scenario, cfg))
     params = _neutral({"params": variables["params"]}, neutral)
     return params, optimiser(cfg).init(params)
 
@@ -326,12 +101,12 @@ def _optimise(
     ``fori_loop`` (a scan), which reverse-mode differentiation goes through;
     the early stop's ``while_loop`` does not.
     """
-    shifted, s0 = _shift(scenario)
+    shifted, s0 = objective.shift(scenario)
     tx = optimiser(cfg, eps_root=1e-12 if differentiable else 0.0)
     o = cfg.optimiser
 
     def evaluate(p, it, probes=None):
-        out, sown = _rollout(p, shifted, cfg, probes)
+        out, sown = objective.rollout_sown(p, shifted, cfg, probes)
         feasible = metrics.is_feasible(out.positions, shifted, cfg)
         best = _Best(p, out.positions, out.attention, out.loss, out.u_total, feasible, it)
         return out.loss, (best, sown)
@@ -340,7 +115,7 @@ def _optimise(
         if differentiable:  # plain autodiff: the deferred gradient's stop_gradient would
             # hide the weights' uses from a derivative through the optimisation
             return jax.value_and_grad(evaluate, has_aux=True)(p, it)
-        return value_and_grad(lambda p, probes: evaluate(p, it, probes), p, shifted, cfg)
+        return objective.value_and_grad(lambda p, pr: evaluate(p, it, pr), p, shifted, cfg)
 
     def keep(new: _Best, old: _Best) -> _Best:
         return _pick(better(new.feasible, new.loss, old.feasible, old.loss), new, old)
@@ -382,7 +157,8 @@ def _optimise(
         velocities=vel,
         accelerations=acc,
         jerk=jerk,
-        attention=best.attention[:, jnp.argsort(actor_order(scenario))],  # back to the slots
+        # the attention back in the caller's slot order
+        attention=best.attention[:, jnp.argsort(objective.actor_order(scenario))],
         loss=best.u_total,
         objective=best.loss,
         loss_history=history,
@@ -438,30 +214,6 @@ def _optimise_numbers(params, opt_state, scenario, numbers, cfg, differentiable)
 
 _optimise_jit = jax.jit(_optimise_numbers, static_argnames=("cfg", "differentiable"))
 _init_jit = jax.jit(_init, static_argnames="cfg")
-
-
-def default_key(key: jax.Array | int | None) -> jax.Array:
-    """``key``; ``jax.random.key(key)`` for an int seed in [0, 2**32);
-    ``jax.random.key(0)`` when None."""
-    if key is None:
-        return jax.random.key(0)
-    if isinstance(key, bool) or (isinstance(key, int | np.integer) and not 0 <= key < 2**32):
-        raise ValueError(f"key={key!r}: pass a jax.random.key(...) or an int seed in [0, 2**32)")
-    if isinstance(key, int | np.integer):
-        return jax.random.key(int(key))
-    if not hasattr(key, "dtype"):
-        raise ValueError(
-            f"key={key!r} ({type(key).__name__}): pass a jax.random.key(...) or an int seed"
-        )
-    return key
-
-
-def key_data(key: jax.Array | None) -> jax.Array:
-    """uint32 data of a typed or legacy key (what ``per_device`` takes: plain
-    arrays can be placed on every device of every process)."""
-    key = default_key(key)
-    typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
-    return jax.random.key_data(key) if typed else key
 
 
 def per_device(cfg: PlannerConfig, mode: Mode = "map"):
@@ -529,8 +281,8 @@ def init(
 ) -> tuple[Any, Any]:
     """Initial network weights and optimiser state for ``scenario``'s padding."""
     cfg = PlannerConfig() if cfg is None else cfg
-    check_inputs(scenario, cfg, batched=False)
-    return _init_jit(scenario.replace(meta=()), cfg.static(), default_key(key))
+    checks.check_inputs(scenario, cfg, batched=False)
+    return _init_jit(scenario.replace(meta=()), cfg.static(), checks.default_key(key))
 
 
 def plan(
@@ -557,12 +309,12 @@ def plan(
     configs that differ only in those share one compiled function (``split``).
     """
     cfg = PlannerConfig() if cfg is None else cfg
-    check_inputs(scenario, cfg, batched=False)
+    checks.check_inputs(scenario, cfg, batched=False)
     # the body of plan_batch's lax.map, so that plan() and plan_batch() agree to
     # the bit: Adam's normalised steps amplify float differences of two
     # differently compiled programs into different plans
     one = jax.tree.map(lambda x: x[None], scenario.replace(meta=()))
-    out = _single_device(split(cfg)[0])(one, key_data(key), per_scenario(cfg, 1))
+    out = _single_device(split(cfg)[0])(one, checks.key_data(key), per_scenario(cfg, 1))
     return jax.tree.map(lambda x: x[0], out)
 
 
@@ -636,7 +388,7 @@ def replan(
     through it. ``plan`` is not reverse-differentiable: its restarts and
     early stop are ``while_loop``s.
     """
-    check_inputs(scenario, cfg, batched=False)
+    checks.check_inputs(scenario, cfg, batched=False)
     check_warm_start(scenario, cfg, params, opt_state)
     static, traced = split(cfg)
     numbers = cfg.numbers() if traced else {}

@@ -275,7 +275,7 @@ def _conflict(obs: _Observation, ego_size, scenario: Scenario, cfg: PlannerConfi
 
 class SumoWorld:
     """A ``control.World`` of the libsumo simulation loaded in this process,
-    the ego ``ego_id`` in it (``cosim.run`` loads it and subscribes).
+    the ego ``ego_id`` in it (``cosim.run`` loads it).
 
     Each step it records what it observed (``observations``, the commanded
     positions, SUMO's collisions, whether the ego met a real conflict), and
@@ -289,7 +289,16 @@ class SumoWorld:
         cfg: PlannerConfig,
         predictor: predict.Predictor,
         events: tuple[Event, ...],
+        around: float,
     ):
+        """Subscribes to the ego and to the vehicles within ``around`` [m] of it."""
+        import libsumo
+        from libsumo import constants as c
+
+        variables = [c.VAR_POSITION, c.VAR_SPEED, c.VAR_ACCELERATION, c.VAR_ANGLE,
+                     c.VAR_LENGTH, c.VAR_WIDTH]  # fmt: skip
+        libsumo.vehicle.subscribeContext(ego_id, c.CMD_GET_VEHICLE_VARIABLE, around, variables)
+        libsumo.vehicle.subscribe(ego_id, variables)
         self.ego_id, self.scenario, self.cfg, self.predictor = ego_id, scenario, cfg, predictor
         path = scenario.reference_path
         self.path = path

@@ -10,7 +10,7 @@ input raises ``ValueError`` naming the field and what to do about it.
 
 Where a pytree lives: the contracts that cross modules (what users pass in and
 get back) live here; a pytree used by one producer and its callers lives with
-that producer (``planner.Rollout``, ``behavior.Constraints``,
+that producer (``objective.Rollout``, ``behavior.Constraints``,
 ``frenet.ReferencePath``, ``baselines.frenet.MFPPlan``, ``closed_loop.Drive``).
 The configs are in ``config``, the host builders in ``builders``.
 """

@@ -1,4 +1,5 @@
-"""Matplotlib figures: metric box plots and scenarios drawn in Cartesian coordinates.
+"""Matplotlib figures: metric box plots, scenarios drawn in Cartesian coordinates,
+and closed-loop runs animated (``animate_run``).
 
 Figures are written atomically (a temporary file, then a rename). The module
 leaves matplotlib's backend alone, so figures show in notebooks and with
@@ -217,3 +218,102 @@ def draw_drive(
     att.legend(fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def animate_run(result: dict, scenario: Scenario, path: str | Path, every: int = 2) -> Path:
+    """A GIF of one run in Cartesian coordinates: the ego (blue) and the actors
+    (grey) as rectangles, the ego's lead (red outline) with its gap and safe
+    distance, the plan executed from the last replan (blue line, red when the
+    fail-safe drove), the actors' predictions of that replan (dotted), and
+    below it the ego's speed over the run.
+
+    ``result``: one run of ``cosim_bench`` with its ``"trajectory"``.
+    """
+    import jax.numpy as jnp
+    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.patches import Rectangle
+
+    from stgjax import safety
+
+    traj = result["trajectory"]
+    as_float = lambda x: np.asarray(x, dtype=float)  # noqa: E731  (None -> nan)
+    pos, actors = as_float(traj["positions"]), as_float(traj["actors"])
+    size = as_float(traj["actor_size"]).reshape(-1, 2)
+    speed, actor_speed = as_float(traj["ego_speed"]), as_float(traj["actor_speed"])
+    replans, plans = np.asarray(traj["replans"], int), as_float(traj["plans"])
+    predicted, failsafe = as_float(traj["predicted"]), np.asarray(traj["failsafe"], bool)
+    path_ = scenario.reference_path
+    to_xy = lambda sd: np.asarray(frenet.to_cartesian(jnp.asarray(sd, jnp.float32), path_))  # noqa: E731
+    ego_xy = to_xy(pos)
+    ego_size = np.asarray(scenario.ego_size, float)
+    lead, gap = (np.zeros(actors.shape[:2], bool), np.zeros(actors.shape[:2]))
+    if actors.shape[1]:
+        valid = np.isfinite(actors[..., 0])
+        lead, gap = safety.leads(
+            jnp.asarray(pos, jnp.float32), jnp.asarray(ego_size, jnp.float32),
+            jnp.asarray(np.nan_to_num(actors, nan=-1e6), jnp.float32),
+            jnp.asarray(size, jnp.float32), jnp.asarray(valid),
+        )  # fmt: skip
+        lead, gap = np.asarray(lead) & valid, np.asarray(gap, float)
+    fig, (ax, ax_v) = plt.subplots(
+        2, 1, figsize=(9, 4.2), height_ratios=(2.2, 1), layout="constrained"
+    )
+    centres = np.asarray(scenario.lane_centers)[np.asarray(scenario.lane_valid)]
+    half = float(scenario.lane_width) / 2
+    t = np.arange(len(pos)) * 0.1
+    ax_v.plot(t, speed * 3.6, color="tab:blue", lw=1.2, label="ego")
+    ax_v.set_xlabel("time [s]")
+    ax_v.set_ylabel("speed [km/h]")
+    ax_v.grid(alpha=0.3)
+    cursor = ax_v.axvline(0.0, color="k", lw=0.8)
+
+    def frame(k):
+        ax.clear()
+        x0 = ego_xy[k, 0]
+        edges = []
+        for c in (*(centres - half), centres.max() + half):
+            line = to_xy(np.stack([np.linspace(pos[k, 0] - 80, pos[k, 0] + 100, 2),
+                                   np.full(2, c)], -1))  # fmt: skip
+            ax.plot(line[:, 0], line[:, 1], color="0.6", lw=0.8)
+            edges.append(line[:, 1])
+        r = int(np.searchsorted(replans, k, side="right")) - 1
+        if r >= 0 and plans.size:
+            plan_xy = to_xy(plans[r])
+            label = "fail-safe (braking)" if failsafe[r] else "plan"
+            ax.plot(plan_xy[:, 0], plan_xy[:, 1], color="tab:red" if failsafe[r] else "tab:blue",
+                    lw=1.2, label=label)  # fmt: skip
+            if predicted.size:
+                for a in range(predicted.shape[2]):
+                    p = predicted[r, :, a]
+                    if np.isfinite(p[:, 0]).any():
+                        pxy = to_xy(np.nan_to_num(p))
+                        ax.plot(pxy[:, 0], pxy[:, 1], ":", color="0.3", lw=0.8,
+                                label="prediction" if a == 0 else None)  # fmt: skip
+        ax.add_patch(Rectangle(ego_xy[k] - ego_size / 2, *ego_size, color="tab:blue",
+                               label="ego"))  # fmt: skip
+        ok = np.isfinite(actors[k, :, 0])
+        i_lead = int(np.argmin(np.where(lead[k], gap[k], np.inf))) if lead[k].any() else None
+        if ok.any():
+            xy = to_xy(np.nan_to_num(actors[k]))
+            for a in np.flatnonzero(ok):
+                ax.add_patch(Rectangle(xy[a] - size[a] / 2, size[a, 0], size[a, 1], color="0.5",
+                                       ec="tab:red" if a == i_lead else None, lw=1.5))  # fmt: skip
+        text = f"t = {k * 0.1:.1f} s, ego {speed[k] * 3.6:.0f} km/h"
+        if i_lead is not None:
+            need = float(safety.safe_distance(speed[k], actor_speed[k, i_lead], scenario.limits))
+            text += f"; lead gap {gap[k, i_lead]:.1f} m (safe distance {need:.1f} m)"
+        ax.set_title(f"{result['planner']} in closed loop, {result['density']} "
+                     f"#{result['index']}: {text}", fontsize=9)  # fmt: skip
+        ax.set_xlim(x0 - 60, x0 + 100)
+        ax.set_ylim(np.min(edges) - 1.5, np.max(edges) + 3.5)  # the road, room for the legend
+        ax.set_aspect(2.0)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m] (stretched x2)")
+        ax.legend(loc="upper left", fontsize=7, ncol=4)
+        cursor.set_xdata([k * 0.1, k * 0.1])
+
+    anim = FuncAnimation(fig, frame, frames=range(0, len(pos), every))
+    with atomic.replacing(path) as tmp:
+        anim.save(tmp, writer=PillowWriter(fps=10))
+    plt.close(fig)
+    return path

@@ -3,11 +3,19 @@
 import os
 import tempfile
 
-import jax
-import numpy as np
-import pytest
+# The tests compile many planner variants and run each briefly: with XLA's
+# backend optimisation off they compile about a quarter faster (and run about
+# twice as slow), measured on the 2-core development machine. Set before jax
+# starts its backend; subprocesses that the tests start inherit it.
+os.environ["XLA_FLAGS"] = " ".join(
+    [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0"]
+).strip()
 
-import stgjax
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import stgjax  # noqa: E402
 
 # pytest-xdist workers of one run share JAX's persistent compilation cache, so
 # a planner that two test files compile is compiled once

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stgjax import bench
+from stgjax import bench, bench_plan
 
 
 @pytest.fixture(scope="module")
@@ -69,22 +69,22 @@ def test_quick_json_matches_the_schema(quick):
 
 def test_the_plans_are_split_into_calls_of_one_size():
     for n, n_dev in [(300, 2), (3, 2), (1, 1), (301, 2), (100, 1), (7, 4)]:
-        size, pieces = bench._chunks(n, n_dev)
-        assert size % n_dev == 0 and size <= max(bench.CHUNK * n_dev, n_dev)
+        size, pieces = bench_plan.chunks(n, n_dev)
+        assert size % n_dev == 0 and size <= max(bench_plan.CHUNK * n_dev, n_dev)
         covered = [i for sl in pieces for i in range(sl.start, sl.stop)]
         assert covered == list(range(n))  # every scenario once, in order
         assert all(sl.stop - sl.start <= size for sl in pieces)
 
 
 def test_previous_phases_come_only_from_a_run_of_as_many_scenarios(tmp_path):
-    assert bench._previous_phases(tmp_path, 300) == {}  # no report yet
+    assert bench_plan.previous_phases(tmp_path, 300) == {}  # no report yet
     report = {"results": {"low": {"STG": {"n": 100}}, "high": {"STG": {"n": 200}}},
               "timing": {"phases_s": {"stg_batch": 61.5}}}  # fmt: skip
     (tmp_path / "bench.json").write_text(json.dumps(report))
-    assert bench._previous_phases(tmp_path, 300) == {"stg_batch": 61.5}
-    assert bench._previous_phases(tmp_path, 9) == {}
+    assert bench_plan.previous_phases(tmp_path, 300) == {"stg_batch": 61.5}
+    assert bench_plan.previous_phases(tmp_path, 9) == {}
     (tmp_path / "bench.json").write_text("{ truncated")
-    assert bench._previous_phases(tmp_path, 300) == {}
+    assert bench_plan.previous_phases(tmp_path, 300) == {}
 
 
 @pytest.mark.slow

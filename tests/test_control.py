@@ -71,10 +71,16 @@ def test_a_lead_braking_between_replans_is_met_at_the_next_step():
     assert list(trace.steps[:2]) == [0, k_star]
     met = trace.decisions[1]
     assert met.critical and met.failsafe and not met.feasible
-    # the fail-safe brakes from that step at the stopping deceleration, clipped to [3, 8]
+    # the fail-safe brakes from that step at the stopping deceleration, clipped to
+    # [3, 8]: the step's speed is 20 - a dt, and the next step brakes from it
     a = np.clip(flags[k_star][1], 3.0, 8.0)
-    want = ego_s[k_star] + 20.0 * DT - 0.5 * a * DT**2
+    want = ego_s[k_star] + (20.0 - a * DT) * DT
     np.testing.assert_allclose(trace.commands[k_star].target, [want, 0.0], atol=1e-3)
+    np.testing.assert_allclose(trace.commands[k_star].velocity[0], 20.0 - a * DT, atol=1e-3)
+    # still critical next step: braking goes on from the reached speed, at least as hard
+    then = trace.commands[k_star + 1]
+    assert trace.steps[2] == k_star + 1 and then.critical
+    assert then.velocity[0] <= 20.0 - 2 * a * DT + 1e-3
 
 
 def test_without_a_critical_step_the_controller_replans_every_execute_steps():

@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import stgjax
-from stgjax import behavior, graph, metrics, model, planner
+from stgjax import behavior, graph, metrics, model, objective, planner
 from stgjax.model import STGNet
 
 LIM = stgjax.Limits.create(v_max=22.0, v_min=5.0, a_max_long=3.0, a_max_lat=1.5, s_safe=10.0)
@@ -155,7 +155,7 @@ def test_plain_init_creates_only_the_weights():
     assert set(STGNet(SMALL.model).init(jax.random.key(1), g, v_s, v_d)) == {"params"}
 
 
-_rollout = jax.jit(planner.rollout, static_argnums=2)
+_rollout = jax.jit(objective.rollout, static_argnums=2)
 _violations = jax.jit(metrics.kinematic_violations, static_argnums=2)
 
 

@@ -10,7 +10,7 @@ import pytest
 from conftest import SMALL, T, constant_speed_actors, traffic_scenario
 
 import stgjax
-from stgjax import behavior, metrics, planner
+from stgjax import behavior, metrics, objective, planner
 from stgjax.model import STGNet
 from stgjax.types import DTT, Limits
 
@@ -21,10 +21,10 @@ def _net_grad_norm(cfg, scale):
     sc = traffic_scenario(3)
     params, _ = planner.init(sc, cfg, jax.random.key(0))
     params = jax.tree.map(lambda x: scale * x, params)
-    shifted, _ = planner._shift(sc)
+    shifted, _ = objective.shift(sc)
 
     def first_y(p):
-        return planner.rollout(p, shifted, cfg).positions[1, 1]
+        return objective.rollout(p, shifted, cfg).positions[1, 1]
 
     return float(jnp.sqrt(sum(jnp.sum(g**2) for g in jax.tree.leaves(jax.grad(first_y)(params)))))
 
@@ -136,8 +136,8 @@ def test_objective_is_u_total_plus_the_comfort_term():
     sc = traffic_scenario(5)
     cfg = SMALL.replace(comfort=0.01)
     params, _ = planner.init(sc, cfg, jax.random.key(2))
-    shifted, _ = planner._shift(sc)
-    out = planner.rollout(params, shifted, cfg)
+    shifted, _ = objective.shift(sc)
+    out = objective.rollout(params, shifted, cfg)
     # independent: the jerk of the positions by backward differences (metrics)
     _, _, jerk = metrics.kinematics(out.positions, shifted, cfg.dt)
     u_total = stgjax.potentials.u_total(out.positions, shifted, cfg)
@@ -197,8 +197,8 @@ def test_fsps_objective_adds_the_offset_from_the_path():
     sc = traffic_scenario(6, task="FSPS")
     cfg = SMALL.replace(comfort=0.01, path_weight=0.5)
     params, _ = planner.init(sc, cfg, jax.random.key(3))
-    shifted, _ = planner._shift(sc)
-    out = planner.rollout(params, shifted, cfg)
+    shifted, _ = objective.shift(sc)
+    out = objective.rollout(params, shifted, cfg)
     _, _, jerk = metrics.kinematics(out.positions, shifted, cfg.dt)
     want = (
         float(out.u_total)
@@ -207,7 +207,7 @@ def test_fsps_objective_adds_the_offset_from_the_path():
     )
     np.testing.assert_allclose(out.loss, want, rtol=1e-3)
     # DTT has no path to follow: the same weights, no offset term
-    dtt = planner.rollout(params, shifted.replace(task=jnp.int32(DTT)), cfg)
+    dtt = objective.rollout(params, shifted.replace(task=jnp.int32(DTT)), cfg)
     _, _, jerk = metrics.kinematics(dtt.positions, shifted, cfg.dt)
     comfort = 0.01 * np.sum(np.asarray(jerk[1:]) ** 2)
     np.testing.assert_allclose(dtt.loss, float(dtt.u_total) + comfort, rtol=1e-3)

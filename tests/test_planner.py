@@ -10,7 +10,7 @@ import pytest
 from conftest import SMALL, constant_speed_actors, traffic_scenario
 
 import stgjax
-from stgjax import behavior, graph, metrics, planner
+from stgjax import behavior, graph, metrics, objective, planner
 
 
 def assert_plans_close(a, b, atol=1e-4, loss_rtol=1e-4):
@@ -22,8 +22,8 @@ def test_rollout_jit_equals_eager():
     sc = traffic_scenario(1)
     params, _ = stgjax.init(sc, SMALL, jax.random.key(0))
     with jax.disable_jit():
-        eager = planner.rollout(params, sc, SMALL)
-    jitted = jax.jit(planner.rollout, static_argnums=2)(params, sc, SMALL)
+        eager = objective.rollout(params, sc, SMALL)
+    jitted = jax.jit(objective.rollout, static_argnums=2)(params, sc, SMALL)
     # float32 reassociation under jit, amplified over 50 steps by the windows'
     # clips: the last positions agree to 1e-3 relative, the first ten to 1e-5
     np.testing.assert_allclose(eager.positions[:10], jitted.positions[:10], rtol=1e-5, atol=1e-5)
@@ -33,29 +33,29 @@ def test_rollout_jit_equals_eager():
 
 @pytest.mark.parametrize("attention", ["dense", "segment"])
 def test_deferred_weight_gradient_equals_autodiff(attention):
-    # planner.value_and_grad computes each weight matrix's gradient after the
+    # objective.value_and_grad computes each weight matrix's gradient after the
     # scan from the sown inputs and the perturbations' gradients; it must equal
     # jax.value_and_grad of the same loss (the segment kernel defers only the
     # input projection and the MLP)
     cfg = SMALL.replace(model=dataclasses.replace(SMALL.model, attention=attention))
-    sc, _ = planner._shift(traffic_scenario(1))
+    sc, _ = objective.shift(traffic_scenario(1))
     params, _ = stgjax.init(sc, cfg, jax.random.key(3))
 
-    def objective(p, probes):
-        out, sown = planner._rollout(p, sc, cfg, probes)
+    def loss_fn(p, probes):
+        out, sown = objective.rollout_sown(p, sc, cfg, probes)
         return out.loss, (out.u_total, sown)
 
     (loss, (u_total, _)), deferred = jax.jit(
-        lambda p: planner.value_and_grad(objective, p, sc, cfg)
+        lambda p: objective.value_and_grad(loss_fn, p, sc, cfg)
     )(params)
-    plain_loss, plain = jax.jit(jax.value_and_grad(lambda p: planner.rollout(p, sc, cfg).loss))(
+    plain_loss, plain = jax.jit(jax.value_and_grad(lambda p: objective.rollout(p, sc, cfg).loss))(
         params
     )
     np.testing.assert_allclose(loss, plain_loss, rtol=1e-6)
     assert jax.tree.structure(deferred) == jax.tree.structure(plain)
     for a, b in zip(jax.tree.leaves(deferred), jax.tree.leaves(plain), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
-    # the public step, planner.loss_and_grad, is the same computation, compiled
+    # the public step, objective.loss_and_grad, is the same computation, compiled
     # as another program (the scenario an argument, not a constant): separately
     # compiled programs of one function round differently through the 50 chained
     # steps, seen up to 6.3e-3 of a leaf's largest entry (plain autodiff, jit
@@ -63,12 +63,12 @@ def test_deferred_weight_gradient_equals_autodiff(attention):
     # than the constant gap did; the segment kernel in a worker that loaded
     # programs from the persistent cache), so the bound is 1e-2 of it; a wrong
     # term would be O(1)
-    step_loss, step_grads = jax.jit(planner.loss_and_grad, static_argnums=2)(params, sc, cfg)
+    step_loss, step_grads = jax.jit(objective.loss_and_grad, static_argnums=2)(params, sc, cfg)
     np.testing.assert_allclose(step_loss, plain_loss, rtol=1e-6)
     for a, b in zip(jax.tree.leaves(step_grads), jax.tree.leaves(plain), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-2 * float(jnp.max(jnp.abs(b))))
     # and the deferred path really took the weight matrices out of the scan
-    probes = planner._probes(sc, cfg)
+    probes = objective.make_probes(sc, cfg)
     assert {"w_in", "mlp0", "mlp1"} <= set(probes)
     assert ("gat0" in probes) == (attention == "dense")
 
@@ -116,20 +116,20 @@ def test_slot_order_and_empty_slots_change_nothing():
     # 1.1e-5 relative, the loss to 7e-6, each gradient leaf to 1.9e-3 of its
     # largest entry)
     params, _ = stgjax.init(sc, SMALL, jax.random.key(0))
-    rollout = jax.jit(planner.rollout, static_argnums=2)
+    rollout = jax.jit(objective.rollout, static_argnums=2)
     np.testing.assert_allclose(
         rollout(params, permuted, SMALL).positions,
         rollout(params, sc, SMALL).positions,
         rtol=1e-4,
         atol=1e-4,
     )
-    step = jax.jit(planner.loss_and_grad, static_argnums=2)
+    step = jax.jit(objective.loss_and_grad, static_argnums=2)
     (loss, grads), (loss_p, grads_p) = step(params, sc, SMALL), step(params, permuted, SMALL)
     np.testing.assert_allclose(loss_p, loss, rtol=1e-4)
     for a, b in zip(jax.tree.leaves(grads_p), jax.tree.leaves(grads), strict=True):
         np.testing.assert_allclose(a, b, atol=1e-2 * float(jnp.max(jnp.abs(b))))
     # Adam's normalised steps would turn those roundings into other iterates
-    # after a step or two; the planner sorts the slots (planner.actor_order)
+    # after a step or two; the planner sorts the slots (objective.actor_order)
     # before it sums over them, so a permuted scene is planned as the same
     # problem: the same plan to 1e-6 m, attention permuted with the slots
     again = stgjax.plan(permuted, SMALL)
@@ -234,7 +234,7 @@ def test_neutral_start_takes_the_middle_of_every_window():
     # lane the lateral window is symmetric and the ego keeps its lane
     sc = stgjax.make_scenario([0.0, 0.0, 18.0, 0.0])
     params, _ = planner._init(sc, SMALL, jax.random.key(1), neutral=True)
-    out = planner.rollout(params, sc, SMALL)
+    out = objective.rollout(params, sc, SMALL)
     np.testing.assert_allclose(np.asarray(out.positions[:, 1]), 0.0, atol=1e-6)
     state = jnp.concatenate([sc.ego, sc.ego_accel])
     c = behavior.constraints_at(
@@ -245,4 +245,4 @@ def test_neutral_start_takes_the_middle_of_every_window():
         np.asarray(out.positions[1]), [float(v_s.mean()), float(v_d.mean())], atol=1e-5
     )
     random, _ = planner._init(sc, SMALL, jax.random.key(1))
-    assert not np.allclose(planner.rollout(random, sc, SMALL).positions, out.positions)
+    assert not np.allclose(objective.rollout(random, sc, SMALL).positions, out.positions)

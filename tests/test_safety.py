@@ -165,9 +165,13 @@ def test_the_fail_safe_brakes_in_lane_when_no_plan_is_feasible():
     pos, failsafe = control.safeguard(p.positions, p.feasible, sc, SMALL)
     assert bool(failsafe)
     # stopping within 5 m less a standing ego's safe distance needs > 8 m/s^2: the
-    # emergency 8 m/s^2, s = 20 t - 4 t^2 until it stands at t = 2.5 s, 25 m on
-    tc = np.minimum(T, 2.5)
-    np.testing.assert_allclose(np.asarray(pos[:, 0]), 20 * tc - 4 * tc**2, atol=1e-4)
+    # emergency 8 m/s^2, step speeds v_k = 20 - 0.8 k to a stop at k = 25, and
+    # s_k = 0.1 sum_{i<=k} v_i = 2 k - 0.04 k (k + 1): 24 m on at the stop
+    k = np.minimum(np.arange(len(T)), 25)
+    np.testing.assert_allclose(np.asarray(pos[:, 0]), 2 * k - 0.04 * k * (k + 1), atol=1e-4)
+    # the speeds the positions give (backward differences) fall by the full 0.8 m/s a step
+    speeds = np.diff(np.asarray(pos[:, 0])) / 0.1
+    np.testing.assert_allclose(speeds[:3], [19.2, 18.4, 17.6], atol=1e-3)
     np.testing.assert_allclose(np.asarray(pos[:, 1]), 0.3, atol=1e-6)  # in lane
     assert bool(control.critical(sc))
 

@@ -16,6 +16,9 @@ from conftest import SMALL, traffic_scenario
 
 import stgjax
 
+# conftest's XLA flags, and two host devices
+FORCE_TWO = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+
 SHARD_SCRIPT = textwrap.dedent(
     """
     import sys
@@ -35,7 +38,7 @@ SHARD_SCRIPT = textwrap.dedent(
 
 @pytest.mark.slow
 def test_two_forced_host_devices_give_the_same_plans():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = dict(os.environ, XLA_FLAGS=FORCE_TWO)
     script = SHARD_SCRIPT.format(tests=str(Path(__file__).parent))
     out = subprocess.run(
         [sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=900
@@ -67,7 +70,7 @@ def test_two_jax_distributed_processes_give_the_same_plans(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = dict(os.environ, XLA_FLAGS=FORCE_TWO)
     procs = [
         subprocess.Popen(
             [

@@ -11,7 +11,7 @@ import pytest
 from conftest import constant_speed_actors
 
 import stgjax
-from stgjax import bench
+from stgjax import bench, checks
 from stgjax.scenarios import __main__ as scenarios_cli
 
 ACTORS, SPEED = constant_speed_actors([30.0, -20.0], [0.0, 3.2], [15.0, 20.0])
@@ -283,10 +283,9 @@ def test_closed_loop_bench_arguments_are_named(tmp_path, capsys):
 
 def test_an_int_seed_is_a_key_and_other_keys_are_named():
     sc = stgjax.make_scenario([0.0, 0.0, 15.0, 0.0])
-    from stgjax import planner
 
     np.testing.assert_array_equal(
-        jax.random.key_data(planner.default_key(3)), jax.random.key_data(jax.random.key(3))
+        jax.random.key_data(checks.default_key(3)), jax.random.key_data(jax.random.key(3))
     )
     for bad in (-1, 2**32, "zero", 1.5):
         with pytest.raises(ValueError, match="key"):

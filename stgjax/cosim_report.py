@@ -1,0 +1,105 @@
+"""The closed-loop benchmark's report: per density and planner the medians
+of ``cosim.score`` (``summarize``), as markdown (``markdown``), and the stress
+runs' table (``stress_markdown``).
+
+Not for: running the benchmark (``cosim_bench``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+PLANNERS = ("STG", "MFP", "SL2015")
+COLUMNS = (  # (metric, header, digits); nuPlan's name in brackets where it means the same
+    ("collision_sumo", "collisions (SUMO)", None),
+    ("collision", "collisions (rectangles) [no_ego_at_fault_collisions]", None),
+    ("ttc_min", "min TTC [s]", 2),
+    ("time_ttc_below_1_5_s", "time TTC < 1.5 s [s] [time_to_collision_within_bound]", 2),
+    ("time_in_safety_gap", "time inside a lead's safe distance [s]", 2),
+    ("progress", "progress [m] [ego_progress_along_expert_route]", 1),
+    ("discomfort", "discomfort [m/s³]", 2),
+    ("max_accel_long", "max accel long [m/s²] [ego_is_comfortable]", 2),
+    ("max_jerk", "max jerk [m/s³]", 1),
+    ("lane_offset", "lane offset [m]", 2),
+    ("lane_changes", "lane changes", 1),
+    ("fallbacks", "fallback plans", 1),
+    ("failsafes", "fail-safe decisions", 1),
+    ("emergency_steps", "emergency steps", 1),
+    ("conflicts", "prediction conflicts", 1),
+)
+
+
+def summarize(results: list[dict]) -> dict:
+    """Per density and planner: runs, failed runs, medians (collision counts summed)."""
+    table: dict = {}
+    for r in results:
+        row = table.setdefault(r["density"], {}).setdefault(r["planner"], {"runs": 0, "errors": 0})
+        row["runs"] += 1
+        if r.get("error"):
+            row["errors"] += 1
+    for density, per in table.items():
+        for planner, row in per.items():
+            ok = [
+                r for r in results
+                if r["density"] == density and r["planner"] == planner and not r.get("error")
+            ]  # fmt: skip
+            for metric, _, _ in COLUMNS:
+                values = np.asarray([r[metric] for r in ok], float)
+                if metric.startswith("collision"):
+                    row[metric] = int(values.sum())
+                else:
+                    row[metric] = float(np.median(values)) if values.size else None
+            row["driven_s"] = float(np.median([r["driven_s"] for r in ok])) if ok else None
+    return table
+
+
+def markdown(summary: dict, header: str) -> str:
+    cols = " | ".join(h for _, h, _ in COLUMNS)
+    lines = [header, "", f"| density | planner | runs | driven [s] | {cols} |",
+             "|" + "---|" * (4 + len(COLUMNS))]  # fmt: skip
+    for density, per in summary.items():
+        for planner in PLANNERS:
+            row = per.get(planner)
+            if row is None:
+                continue
+            cells = []
+            for metric, _, digits in COLUMNS:
+                x = row.get(metric)
+                cells.append(
+                    "-" if x is None else (f"{x}" if digits is None else f"{x:.{digits}f}")
+                )
+            runs = f"{row['runs'] - row['errors']}/{row['runs']}"
+            driven = "-" if row.get("driven_s") is None else f"{row['driven_s']:.1f}"
+            lines.append(
+                f"| {density} | {planner} | {runs} | {driven} | " + " | ".join(cells) + " |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def stress_markdown(results: list[dict]) -> str:
+    """Per density, event and planner: the events that engaged, the collisions
+    (SUMO or rectangles), those in events that braking at the emergency
+    deceleration from the event avoids, median min TTC and emergency steps."""
+    lines = [
+        "| density | event | planner | engaged | avoidable | collisions | in avoidable "
+        "| min TTC [s] | emergency steps | fail-safe decisions |",
+        "|" + "---|" * 10,
+    ]
+    keys = sorted({(r["density"], r["stress"]) for r in results if r.get("stress")})
+    for density, kind in keys:
+        for planner in PLANNERS:
+            rows = [r for r in results if r["density"] == density and r.get("stress") == kind
+                    and r["planner"] == planner and not r.get("error")]  # fmt: skip
+            engaged = [r for r in rows if r["events"] and r["events"][0].get("step") is not None]
+            hit = [r for r in engaged if r["collision"] or r["collision_sumo"]]
+            avoidable = [r for r in engaged if r["events"][0].get("avoidable")]
+            hit_avoidable = [r for r in hit if r["events"][0].get("avoidable")]
+            med = lambda m, rs=engaged: (  # noqa: E731
+                f"{np.median([r[m] for r in rs]):.2f}" if rs else "-"
+            )
+            lines.append(
+                f"| {density} | {kind} | {planner} | {len(engaged)}/{len(rows)} | "
+                f"{len(avoidable)} | {len(hit)} | {len(hit_avoidable)} | {med('ttc_min')} | "
+                f"{med('emergency_steps')} | {med('failsafes')} |"
+            )
+    return "\n".join(lines) + "\n"
