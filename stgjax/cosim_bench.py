@@ -76,7 +76,7 @@ def _init_worker() -> None:
 def _one(job: Job, out: str, keep_trajectory: bool) -> dict:
     """Runs one closed-loop job in a worker; its JSON lands in OUT/runs."""
     import stgjax
-    from stgjax import cosim
+    from stgjax import cosim, runs
 
     t0 = time.perf_counter()
     try:
@@ -86,7 +86,7 @@ def _one(job: Job, out: str, keep_trajectory: bool) -> dict:
         scenario = stgjax.index(batch, job.index)
         cc = cosim.CosimConfig(job.duration, job.execute, job.replan_iters)
         r = cosim.run(scenario, job.planner, cc=cc, events=stress_event(job.stress))
-        result = dict(dataclasses.asdict(job), **cosim.score(r, scenario), ended=r.ended)
+        result = dict(dataclasses.asdict(job), **runs.score(r, scenario), ended=r.ended)
         result["events"] = list(r.events)
         result["replan_ms_median"] = float(np.median(r.replan_ms)) if r.replan_ms.size else None
         if keep_trajectory:

@@ -1,5 +1,5 @@
 """The closed-loop benchmark's report: per density and planner the medians
-of ``cosim.score`` (``summarize``), as markdown (``markdown``), and the stress
+of ``runs.score`` (``summarize``), as markdown (``markdown``), and the stress
 runs' table (``stress_markdown``).
 
 Not for: running the benchmark (``cosim_bench``).
@@ -11,7 +11,7 @@ import numpy as np
 
 PLANNERS = ("STG", "MFP", "SL2015")
 COLUMNS = (  # (metric, header, digits); nuPlan's name in brackets where it means the same
-    ("collision_sumo", "collisions (SUMO)", None),
+    ("collision_sim", "collisions (simulator)", None),
     ("collision", "collisions (rectangles) [no_ego_at_fault_collisions]", None),
     ("ttc_min", "min TTC [s]", 2),
     ("time_ttc_below_1_5_s", "time TTC < 1.5 s [s] [time_to_collision_within_bound]", 2),
@@ -91,7 +91,7 @@ def stress_markdown(results: list[dict]) -> str:
             rows = [r for r in results if r["density"] == density and r.get("stress") == kind
                     and r["planner"] == planner and not r.get("error")]  # fmt: skip
             engaged = [r for r in rows if r["events"] and r["events"][0].get("step") is not None]
-            hit = [r for r in engaged if r["collision"] or r["collision_sumo"]]
+            hit = [r for r in engaged if r["collision"] or r["collision_sim"]]
             avoidable = [r for r in engaged if r["events"][0].get("avoidable")]
             hit_avoidable = [r for r in hit if r["events"][0].get("avoidable")]
             med = lambda m, rs=engaged: (  # noqa: E731

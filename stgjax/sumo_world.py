@@ -6,7 +6,7 @@ the scenario's Frenet frame, moving the ego, and scripted actor events
 ``cosim.run`` loads the simulation and drives a ``SumoWorld`` with the
 controller of ``stgjax.control``.
 
-Not for: starting SUMO (``cosim.run``), scoring a run (``cosim.score``).
+Not for: starting SUMO (``cosim.run``), scoring a run (``runs.score``).
 """
 
 from __future__ import annotations
@@ -19,12 +19,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stgjax import builders, control, frenet, predict, safety
+from stgjax import builders, control, frenet, predict, runs
 from stgjax.config import PlannerConfig
 from stgjax.types import Scenario
 
 DEFAULT_PREDICTOR = predict.held_acceleration(2.0)
-ACCEL_WINDOW = 5  # steps (0.5 s) over which an actor's acceleration is measured
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,20 +106,7 @@ def _feasible_jit():
     return jax.jit(is_feasible, static_argnums=2)
 
 
-@dataclasses.dataclass
-class _Observation:
-    """The ego and the actors around it now, in the scenario's Frenet frame."""
-
-    ego_sd: np.ndarray  # (2,) [m]
-    ego_speed: float  # [m/s]
-    ids: list[str]
-    sd: np.ndarray  # (n, 2) [m]
-    along: np.ndarray  # (n,) speed along the path [m/s]
-    accel: np.ndarray  # (n,) acceleration along the path [m/s^2]
-    size: np.ndarray  # (n, 2) [m]
-
-
-def _observe(ego_id: str, path) -> _Observation:
+def _observe(ego_id: str, path) -> runs.Observation:
     import libsumo
 
     v = libsumo.vehicle
@@ -131,13 +117,13 @@ def _observe(ego_id: str, path) -> _Observation:
     ids = sorted(i for i in around if i != ego_id)
     if not ids:
         empty = np.zeros(0)
-        return _Observation(
+        return runs.Observation(
             ego_sd, float(ego["speed"][0]), ids, np.zeros((0, 2)), empty, empty, np.zeros((0, 2))
         )
     a = _centres(around, ids)
     sd = _bucketed(to_frenet, a["centre"], path)
     cos = np.cos(a["heading"] - _bucketed(heading_at, sd[:, 0], path))
-    return _Observation(
+    return runs.Observation(
         ego_sd, float(ego["speed"][0]), ids, sd, a["speed"] * cos, a["accel"] * cos, a["size"]
     )
 
@@ -155,10 +141,10 @@ class _Events:
         self.records = [dict(kind=e.kind, time=e.time, actor=None) for e in self.events]
         self.braking: dict[str, tuple[float, float]] = {}  # actor -> (decel, final speed)
 
-    def _path_actors(self, obs: _Observation) -> tuple[np.ndarray, np.ndarray]:
-        return lead_gaps(obs.ego_sd, self.ego_size, obs.sd, obs.size)
+    def _path_actors(self, obs: runs.Observation) -> tuple[np.ndarray, np.ndarray]:
+        return runs.lead_gaps(obs.ego_sd, self.ego_size, obs.sd, obs.size)
 
-    def _engage(self, rec: dict, i: int, gap: float, obs: _Observation, step: int) -> None:
+    def _engage(self, rec: dict, i: int, gap: float, obs: runs.Observation, step: int) -> None:
         v_e, v_a = obs.ego_speed, float(obs.along[i])
         b = float(self.limits.a_brake)
         if rec["kind"] == "brake":  # the lead stops: the ego must stop behind it
@@ -167,7 +153,7 @@ class _Events:
             need = max(v_e - v_a, 0.0) ** 2 / (2 * b)
         rec.update(step=step, gap=gap, v_ego=v_e, v_actor=v_a, avoidable=bool(gap > need))
 
-    def step(self, k: int, obs: _Observation) -> None:
+    def step(self, k: int, obs: runs.Observation) -> None:
         """Before SUMO's step k -> k+1, with the observation of step k."""
         import libsumo
 
@@ -222,64 +208,13 @@ def _move_ego(ego_id: str, target: np.ndarray, vel: np.ndarray, path, ego_len: f
     libsumo.vehicle.setSpeed(ego_id, float(np.hypot(*vel)))
 
 
-def _measured_accel(seen: list[_Observation], obs: _Observation, dt: float) -> np.ndarray:
-    """(n,) each actor's change of speed over the last ``ACCEL_WINDOW`` steps
-    [m/s^2]; SUMO's per-step value for an actor seen for less long. SUMO's
-    own per-step acceleration carries its drivers' dawdling (-3 m/s^2 spikes
-    of cars that keep their speed)."""
-    if len(seen) <= ACCEL_WINDOW:
-        return obs.accel
-    earlier = seen[-1 - ACCEL_WINDOW]
-    then = dict(zip(earlier.ids, earlier.along, strict=True))
-    return np.asarray(
-        [
-            (obs.along[i] - then[a]) / (ACCEL_WINDOW * dt) if a in then else obs.accel[i]
-            for i, a in enumerate(obs.ids)
-        ],
-        np.float64,
-    )
-
-
-def lead_gaps(ego_sd, ego_size, sd, size) -> tuple[np.ndarray, np.ndarray]:
-    """``safety.leads`` on host arrays of any leading shape: (lead, gap)."""
-    valid = np.isfinite(sd[..., 0])
-    lead, gap = safety.leads(
-        jnp.asarray(np.nan_to_num(ego_sd), jnp.float32),
-        jnp.asarray(ego_size, jnp.float32),
-        jnp.asarray(np.nan_to_num(sd, nan=-1e6), jnp.float32),
-        jnp.asarray(size, jnp.float32),
-        jnp.asarray(valid),
-    )
-    return np.asarray(lead) & valid, np.asarray(gap, np.float64)
-
-
-def _conflict(obs: _Observation, ego_size, scenario: Scenario, cfg: PlannerConfig) -> bool:
-    """The ego overlaps an actor, or is inside a lead's safe distance (``safety``)."""
-    if not len(obs.sd):
-        return False
-    reach = (ego_size + obs.size) / 2
-    delta = obs.sd - obs.ego_sd
-    overlap = np.any((np.abs(delta[:, 0]) < reach[:, 0]) & (np.abs(delta[:, 1]) < reach[:, 1]))
-    lead, gap = lead_gaps(obs.ego_sd, ego_size, obs.sd, obs.size)
-    inside = np.asarray(
-        safety.inside(
-            jnp.asarray(gap, jnp.float32),
-            jnp.float32(obs.ego_speed),
-            jnp.asarray(obs.along, jnp.float32),
-            scenario.limits,
-            cfg.safety,
-        )
-    )
-    return bool(overlap or np.any(lead & inside))
-
-
-class SumoWorld:
+class SumoWorld(runs.Recorder):
     """A ``control.World`` of the libsumo simulation loaded in this process,
     the ego ``ego_id`` in it (``cosim.run`` loads it).
 
-    Each step it records what it observed (``observations``, the commanded
-    positions, SUMO's collisions, whether the ego met a real conflict), and
-    applies the scripted ``events`` before SUMO's step.
+    Each step it records what it observed (``runs.Recorder``: SUMO's
+    collisions among it), and applies the scripted ``events`` before SUMO's
+    step.
     """
 
     def __init__(
@@ -306,12 +241,9 @@ class SumoWorld:
         self.ego_size = np.asarray(scenario.ego_size, np.float64)
         self.script = _Events(events, scenario, cfg.dt)
         self.k = 0
-        self.ended = "duration"
         self.obs = _observe(ego_id, path)  # subscriptions report at once
-        self.observations = [self.obs]
-        self.commanded = [self.obs.ego_sd]
-        self.collided: list[bool] = []
-        self.conflict: list[bool] = []
+        super().__init__(self.obs)
+        self.events = self.script.records
 
     def _end(self, ego: np.ndarray) -> bool:
         """The ego's horizon would run past the road's end, or SUMO dropped it."""
@@ -328,7 +260,7 @@ class SumoWorld:
         if self._end(ego):
             return None
         o = self.obs
-        accel = _measured_accel(self.observations, o, self.cfg.dt)
+        accel = runs.measured_accel(self.observations, o, self.cfg.dt)
         return builders.scene_at(
             self.scenario, ego, ego_accel, o.sd, o.along, accel, o.size, self.predictor
         )
@@ -342,15 +274,16 @@ class SumoWorld:
             _move_ego(self.ego_id, command.target, command.velocity, self.path, self.ego_size[0])
         libsumo.simulationStep()
         self.k += 1
-        self.collided.append(self.ego_id in libsumo.simulation.getCollidingVehiclesIDList())
+        collided = self.ego_id in libsumo.simulation.getCollidingVehiclesIDList()
         if self.ego_id not in libsumo.vehicle.getIDList():
+            self.collided.append(collided)
             self.ended = "end of road"
             return False
         self.obs = _observe(self.ego_id, self.path)
-        self.observations.append(self.obs)
-        self.commanded.append(self.obs.ego_sd if command is None else command.target)
-        met = command is not None and _conflict(self.obs, self.ego_size, self.scenario, self.cfg)
-        self.conflict.append(met)
+        met = command is not None and runs.conflict(
+            self.obs, self.ego_size, self.scenario, self.cfg
+        )
+        self.record(self.obs, None if command is None else command.target, collided, met)
         return True
 
     def drive_itself(self, steps: int) -> None:
