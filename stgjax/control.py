@@ -189,8 +189,9 @@ class Command:
       plan: (N+1, 2) the positions being executed (the plan or the
         fail-safe's), row 0 where it was made [m].
       feasible: the planner's plan was feasible against the prediction.
-      cold: it was planned from scratch (STG: the first plan, and every warm
-        replan that was infeasible).
+      cold: STG planned from scratch (the first plan, and every warm replan
+        that was infeasible; False for other planners, which have no warm
+        start).
       failsafe: the fail-safe replaced it; critical: the step was critical
         (``critical``), so no plan was made.
       attention: (A,) the attention of the plan's step executed now.
@@ -251,7 +252,7 @@ class Controller:
 
     def _plan(self, state: State, scene: Scenario) -> tuple[State, jax.Array, jax.Array, bool]:
         """A plan from the planner: (state with its attention, (N+1, 2)
-        positions, feasible, cold)."""
+        positions, feasible, cold: STG from scratch)."""
         from stgjax.baselines import frenet as mfp
 
         cfg = self.cfg
@@ -263,10 +264,10 @@ class Controller:
                     f"the planner function returned shape {pos.shape}; it must return "
                     f"({cfg.horizon + 1}, 2) Frenet positions"
                 )
-            return state, pos, _feasible_jit(pos, scene, cfg), True
+            return state, pos, _feasible_jit(pos, scene, cfg), False
         if self.planner == "MFP":
             p = mfp.frenet_plan(scene, cfg)
-            return state, p.positions, _feasible_jit(p.positions, scene, cfg) & p.found, True
+            return state, p.positions, _feasible_jit(p.positions, scene, cfg) & p.found, False
         p = None
         if state.params is not None:
             few = cfg.replace(iters=self.replan_iters)

@@ -143,7 +143,7 @@ def _jobs(args: argparse.Namespace, densities: list[str]) -> list[Job]:
     ]  # fmt: skip
 
 
-def _finished(jobs: list[Job], out: Path) -> dict[str, dict]:
+def finished(jobs: list, out: Path) -> dict[str, dict]:
     """The runs of ``jobs`` that an earlier invocation wrote to OUT/runs."""
     done = {}
     for j in jobs:
@@ -158,12 +158,14 @@ def _finished(jobs: list[Job], out: Path) -> dict[str, dict]:
     return done
 
 
-def _run_all(jobs, done, animated, args, out, t_start) -> list[dict]:
-    """Runs the jobs not ``done`` in worker processes; a pool whose worker died
-    is restarted once, and a run still missing is reported, not lost."""
+def run_jobs(jobs, done, one, animated, workers: int, out: Path, t_start: float) -> list[dict]:
+    """Runs the jobs not ``done`` in ``workers`` processes, ``one(job, out,
+    keep_trajectory)`` each (the jobs named in ``animated`` keep their
+    trajectory); a pool whose worker died is restarted once, and a run still
+    missing is reported, not lost. Returns the results in the jobs' order."""
     todo = [j for j in jobs if j.name not in done]
     print(
-        f"{len(jobs)} runs ({len(done)} already in {out / 'runs'}), {args.workers} workers",
+        f"{len(jobs)} runs ({len(done)} already in {out / 'runs'}), {workers} workers",
         flush=True,
     )
     ctx = multiprocessing.get_context("spawn")
@@ -171,11 +173,9 @@ def _run_all(jobs, done, animated, args, out, t_start) -> list[dict]:
     while todo and tries < 2:
         tries += 1
         try:
-            with cf.ProcessPoolExecutor(
-                args.workers, mp_context=ctx, initializer=_init_worker
-            ) as pool:
+            with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker) as pool:
                 futures = {
-                    pool.submit(_one, j, str(out), j.name in animated.values()): j for j in todo
+                    pool.submit(one, j, str(out), j.name in animated.values()): j for j in todo
                 }
                 for fut in cf.as_completed(futures):
                     r = fut.result()
@@ -235,7 +235,7 @@ def benchmark(args: argparse.Namespace) -> dict:
     for j in jobs:
         if j.planner == "STG":
             animated.setdefault(j.density, j.name)
-    results = _run_all(jobs, _finished(jobs, out), animated, args, out, t_start)
+    results = run_jobs(jobs, finished(jobs, out), _one, animated, args.workers, out, t_start)
     summary = summarize(results)
     wall = time.perf_counter() - t_start
     header = (

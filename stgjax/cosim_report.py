@@ -53,12 +53,13 @@ def summarize(results: list[dict]) -> dict:
     return table
 
 
-def markdown(summary: dict, header: str) -> str:
+def markdown(summary: dict, header: str, planners: tuple[str, ...] = PLANNERS) -> str:
+    """``summarize``'s table under ``header``, the ``planners``' rows per density."""
     cols = " | ".join(h for _, h, _ in COLUMNS)
     lines = [header, "", f"| density | planner | runs | driven [s] | {cols} |",
              "|" + "---|" * (4 + len(COLUMNS))]  # fmt: skip
     for density, per in summary.items():
-        for planner in PLANNERS:
+        for planner in planners:
             row = per.get(planner)
             if row is None:
                 continue

@@ -1,0 +1,215 @@
+"""Closed loop in highway-env (the gymnasium highway simulator with IDM/MOBIL
+traffic): a ``control.World`` of its road (``HighwayWorld``) and ``run``.
+
+An optional extra: ``pip install -e ".[highway]"``. The simulator's
+``highway-v0`` road is a straight multi-lane highway along x (4 m lanes,
+5 x 2 m cars, 10 km long); its other vehicles are IDM drivers that change
+lanes with MOBIL, and they see the ego (they brake behind it, they let it
+in). ``run`` steps the road at 10 Hz (``simulation_frequency``), moves the
+ego to the controller's commanded position every step (position, heading,
+speed: the way ``cosim`` moves SUMO's ego), and records what it observed
+(``runs.Recorder``), so that ``runs.score`` scores it as it scores SUMO runs.
+Planners: ``"STG"``, ``"MFP"``, ``"IDM"`` (highway-env's own IDM/MOBIL
+driver drives the ego: the reference), or a function ``Scenario -> (N+1, 2)``.
+
+The Frenet frame is that of the middle lane: s = x, d = y - y_middle (the
+road is straight; ``frenet.to_frenet`` gives the same, tested).
+
+Not for: SUMO (``cosim``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+
+from stgjax import builders, control, predict, runs
+from stgjax.config import PlannerConfig
+from stgjax.types import Limits, Scenario
+
+LANE_WIDTH = 4.0  # highway-env's StraightLane.DEFAULT_WIDTH [m]
+CAR_SIZE = (5.0, 2.0)  # its Vehicle.LENGTH, Vehicle.WIDTH [m]
+V_MAX = 30.0  # [m/s], the top of highway-env's reward_speed_range: its fast IDM drivers' speed
+AROUND = 100.0  # actors are observed within this distance of the ego [m]
+ROAD_END = 10_000.0  # highway-v0's lanes end at x = 10 km [m]
+DENSITIES = {  # highway-v0's vehicles_count and vehicles_density per density
+    "low": (20, 0.6),
+    "medium": (35, 1.0),
+    "high": (50, 1.5),
+}
+PLANNERS = ("STG", "MFP", "IDM")
+DEFAULT_PREDICTOR = predict.held_acceleration(2.0)
+
+
+def make_env(density: str, seed: int, lanes: int = 3) -> Any:
+    """highway-v0 at 10 Hz, reset with ``seed``; returns the unwrapped env."""
+    import gymnasium
+    import highway_env  # noqa: F401  (registers the environments)
+
+    if density not in DENSITIES:
+        raise ValueError(f"density={density!r}: use one of {', '.join(DENSITIES)}")
+    count, spread = DENSITIES[density]
+    config = dict(
+        simulation_frequency=10, policy_frequency=10, lanes_count=lanes,
+        vehicles_count=count, vehicles_density=spread, duration=10**6,
+    )  # fmt: skip
+    env = gymnasium.make("highway-v0", config=config)
+    env.reset(seed=int(seed))
+    return env.unwrapped
+
+
+def _y_middle(env: Any) -> float:
+    lanes = env.road.network.lanes_list()
+    ys = sorted(float(lane.start[1]) for lane in lanes)
+    return float(np.median(ys))
+
+
+def template(env: Any, cfg: PlannerConfig) -> Scenario:
+    """The scene template of the env's road: its lanes, car size, limits and
+    the middle lane as the reference path (``builders.scene_at`` fills it)."""
+    y0 = _y_middle(env)
+    centres = sorted(float(lane.start[1]) - y0 for lane in env.road.network.lanes_list())
+    ego = env.vehicle
+    return builders.make_scenario(
+        [float(ego.position[0]), float(ego.position[1]) - y0, float(ego.speed), 0.0],
+        ego_size=CAR_SIZE,
+        lane_centers=centres,
+        lane_width=LANE_WIDTH,
+        limits=Limits.create(v_max=V_MAX),
+        reference_path=np.array([[0.0, y0], [ROAD_END, y0]]),
+        horizon=cfg.horizon,
+        dt=cfg.dt,
+        meta={"world": "highway-env"},
+    )
+
+
+class HighwayWorld(runs.Recorder):
+    """A ``control.World`` of a highway-env road; with ``drives_itself`` its
+    own IDM/MOBIL driver keeps the ego."""
+
+    def __init__(
+        self,
+        env: Any,
+        cfg: PlannerConfig,
+        predictor: predict.Predictor = DEFAULT_PREDICTOR,
+        drives_itself: bool = False,
+    ):
+        self.env, self.road, self.cfg, self.predictor = env, env.road, cfg, predictor
+        self.y0 = _y_middle(env)
+        self.template = template(env, cfg)
+        if drives_itself:
+            from highway_env.vehicle.behavior import IDMVehicle
+
+            idm = IDMVehicle.create_from(env.vehicle)
+            self.road.vehicles[self.road.vehicles.index(env.vehicle)] = idm
+            env.vehicle = idm
+        else:  # the controller moves the ego: no action, no dynamics of its own
+            env.vehicle.act = lambda *args, **kwargs: None
+            env.vehicle.step = self._place
+        self.ego = env.vehicle
+        self._target: control.Command | None = None
+        super().__init__(self.observe())
+
+    def observe(self) -> runs.Observation:
+        """The ego and the vehicles within ``AROUND`` of it, in the Frenet frame."""
+        ego = self.ego
+        others = [
+            v for v in self.road.vehicles
+            if v is not ego and abs(v.position[0] - ego.position[0]) < AROUND
+        ]  # fmt: skip
+        sd = np.asarray([(v.position[0], v.position[1] - self.y0) for v in others]).reshape(-1, 2)
+        cos = np.cos([v.heading for v in others])
+        along = np.asarray([v.speed for v in others]) * cos
+        accel = np.asarray([v.action.get("acceleration", 0.0) for v in others]) * cos
+        return runs.Observation(
+            ego_sd=np.array([ego.position[0], ego.position[1] - self.y0]),
+            ego_speed=float(ego.speed * np.cos(ego.heading)),
+            ids=[str(id(v)) for v in others],
+            sd=sd,
+            along=np.asarray(along, np.float64).reshape(-1),
+            accel=np.asarray(accel, np.float64).reshape(-1),
+            size=np.asarray([(v.LENGTH, v.WIDTH) for v in others]).reshape(-1, 2),
+        )
+
+    def _place(self, dt: float) -> None:
+        """The ego's step inside the road's: to the commanded position."""
+        c = self._target
+        self.ego.position = np.array([c.target[0], c.target[1] + self.y0])
+        self.ego.heading = float(np.arctan2(c.velocity[1], max(c.velocity[0], 1.0)))
+        self.ego.speed = float(np.hypot(*c.velocity))
+        self.ego.on_state_update()
+
+    def ended_at(self, ego: np.ndarray) -> bool:
+        """The horizon would run past the road's end."""
+        if ego[0] + ego[2] * self.cfg.horizon * self.cfg.dt > ROAD_END:
+            self.ended = "end of road"
+            return True
+        return False
+
+    def scene(self, ego: np.ndarray, ego_accel: np.ndarray) -> Scenario | None:
+        if self.ended_at(ego):
+            return None
+        o = self.observations[-1]
+        accel = runs.measured_accel(self.observations, o, self.cfg.dt)
+        return builders.scene_at(
+            self.template, ego, ego_accel, o.sd, o.along, accel, o.size, self.predictor
+        )
+
+    def advance(self, command: control.Command | None) -> bool:
+        """One road step (every driver acts, then moves); False once the ego crashed."""
+        self._target = command
+        self.road.act()
+        self.road.step(self.cfg.dt)
+        crashed = bool(self.ego.crashed or self.ego.impact is not None)
+        obs = self.observe()
+        met = command is not None
+        met = met and runs.conflict(obs, np.asarray(CAR_SIZE), self.template, self.cfg)
+        self.record(obs, None if command is None else command.target, crashed, met)
+        if crashed:
+            self.ended = "collision"
+        return not crashed
+
+
+def run(
+    density: str,
+    seed: int,
+    planner: str | Callable[[Scenario], Any] = "STG",
+    cfg: PlannerConfig | None = None,
+    *,
+    duration: float = 30.0,
+    execute: int = 5,
+    replan_iters: int = 5,
+    key: jax.Array | int | None = None,
+    predictor: predict.Predictor = DEFAULT_PREDICTOR,
+) -> tuple[runs.Run, Scenario]:
+    """Drives highway-env's ego for ``duration`` s (see the module docstring).
+
+    Returns:
+      (the ``runs.Run``, the road's scene template, what ``runs.score`` needs).
+
+    Raises:
+      ValueError: an unknown density or planner, or a run shorter than a step.
+    """
+    cfg = PlannerConfig() if cfg is None else cfg
+    steps = int(round(duration / cfg.dt))
+    if steps < 1:
+        raise ValueError(f"duration={duration} s is shorter than one step of {cfg.dt} s")
+    if not (callable(planner) or planner in PLANNERS):
+        raise ValueError(f"planner={planner!r}: use 'STG', 'MFP', 'IDM' or a function")
+    env = make_env(density, seed)
+    if planner == "IDM":
+        world = HighwayWorld(env, cfg, predictor, drives_itself=True)
+        for _ in range(steps):
+            o = world.observations[-1]
+            if world.ended_at(np.array([*o.ego_sd, o.ego_speed, 0.0])) or not world.advance(None):
+                break
+        return runs.pack("IDM", cfg.dt, world, None), world.template
+    controller = control.Controller(planner, cfg, execute, replan_iters)
+    world = HighwayWorld(env, cfg, predictor)
+    o = world.observations[0]
+    start = np.array([o.ego_sd[0], o.ego_sd[1], o.ego_speed, 0.0])
+    trace = control.run(world, controller, start, np.zeros(2), steps, key)
+    return runs.pack(controller.name, cfg.dt, world, trace), world.template

@@ -1,0 +1,159 @@
+"""``python -m stgjax.highway_bench``: the closed-loop benchmark in highway-env.
+
+For each density and each of ``--seeds`` seeds (0, 1, ...) of highway-v0,
+STG, MFP and highway-env's own IDM/MOBIL ego drive ``--duration`` seconds
+(``highway.run``) in worker processes, scored as the SUMO benchmark scores
+its runs (``runs.score``: collisions, time inside a lead's safe distance, min
+TTC, progress, discomfort, conflicts, fail-safe decisions). Each run's scores
+land in ``OUT/runs/`` as it ends (atomically; a second invocation resumes);
+writes ``OUT/highway.json``, ``OUT/highway.md`` and box plots.
+
+Needs the ``highway`` extra: ``pip install -e ".[highway]"``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from stgjax import atomic
+from stgjax.cosim_bench import finished, run_jobs
+from stgjax.cosim_report import markdown, summarize
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One closed-loop run of the benchmark (what its JSON records)."""
+
+    density: str
+    seed: int
+    planner: str
+    duration: float
+    execute: int
+    replan_iters: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.density}-{self.seed:03d}-{self.planner}"
+
+
+def _one(job: Job, out: str, keep_trajectory: bool = False) -> dict:
+    """Runs one job in a worker; its JSON lands in OUT/runs."""
+    from stgjax import highway, runs
+
+    del keep_trajectory  # no animations here
+    t0 = time.perf_counter()
+    try:
+        r, scene = highway.run(
+            job.density, job.seed, job.planner, duration=job.duration,
+            execute=job.execute, replan_iters=job.replan_iters,
+        )  # fmt: skip
+        result = dict(dataclasses.asdict(job), **runs.score(r, scene), ended=r.ended)
+        result["index"] = job.seed
+        result["replan_ms_median"] = float(np.median(r.replan_ms)) if r.replan_ms.size else None
+        result["error"] = None
+    except Exception as err:  # one failed run is reported, the others go on
+        result = dict(dataclasses.asdict(job), error=f"{type(err).__name__}: {err}")
+    result["wall_s"] = time.perf_counter() - t0
+    atomic.write_text(Path(out) / "runs" / f"{job.name}.json", json.dumps(result))
+    return result
+
+
+def benchmark(args: argparse.Namespace) -> dict:
+    """Runs every job (resuming from OUT/runs), then writes the report."""
+    from stgjax import highway, viz
+
+    out = Path(args.out)
+    t_start = time.perf_counter()
+    densities = [d.strip() for d in args.densities.split(",") if d.strip()]
+    jobs = [
+        Job(d, s, p, args.duration, args.execute, args.replan_iters)
+        for d in densities for s in range(args.seeds) for p in highway.PLANNERS
+    ]  # fmt: skip
+    results = run_jobs(jobs, finished(jobs, out), _one, {}, args.workers, out, t_start)
+    summary = summarize(results)
+    wall = time.perf_counter() - t_start
+    header = (
+        f"# Closed loop in highway-env\n\n{len(densities)} densities x {args.seeds} seeds of "
+        f"highway-v0 (3 lanes, 10 Hz) x {args.duration:g} s, replanning every {args.execute} "
+        f"steps ({args.replan_iters} warm STG steps); IDM is highway-env's own IDM/MOBIL ego; "
+        f"{args.workers} worker processes; wall {wall:.0f} s. Medians per run; collisions are "
+        "counted over the runs (simulator: highway-env's crash). Actors are predicted with "
+        "their acceleration over the last 0.5 s held for 2 s."
+    )
+    text = markdown(summary, header, planners=highway.PLANNERS)
+    atomic.write_text(out / "highway.md", text)
+    report = {"config": vars(args), "wall_s": wall, "summary": summary, "runs": results}
+    atomic.write_text(out / "highway.json", json.dumps(report, indent=1))
+    values = {
+        d: {
+            p: {
+                m: np.asarray([r[m] for r in results if r["density"] == d
+                               and r["planner"] == p and not r.get("error")], float)
+                for m in ("progress", "discomfort", "time_in_safety_gap")
+            }
+            for p in highway.PLANNERS
+        }
+        for d in densities
+    }  # fmt: skip
+    metrics = (
+        ("progress", "Progress [m]"),
+        ("discomfort", "Discomfort [m/s³]"),
+        ("time_in_safety_gap", "Time inside a lead's safe distance [s]"),
+    )
+    viz.save(viz.box_plots(values, metrics=metrics), out / "highway_boxplots.png")
+    print(text)
+    print(f"wrote {out / 'highway.md'}, {out / 'highway.json'} and the box plots; {wall:.0f} s")
+    return report
+
+
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    from stgjax import highway
+
+    ap = argparse.ArgumentParser(
+        prog="python -m stgjax.highway_bench",
+        description=__doc__.splitlines()[0].replace("``", ""),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    ap.add_argument("--densities", default="low,medium,high", help="comma list")
+    ap.add_argument("--seeds", type=int, default=5, help="highway-v0 seeds 0..N-1 per density")
+    ap.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run")
+    ap.add_argument("--execute", type=int, default=5, help="plan steps executed per replan")
+    ap.add_argument("--replan-iters", type=int, default=5, help="warm STG optimiser steps")
+    ap.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 2), help="processes")
+    ap.add_argument("--out", default="results/highway", help="report folder")
+    args = ap.parse_args(argv)
+    names = [d.strip() for d in args.densities.split(",") if d.strip()]
+    if not names or any(d not in highway.DENSITIES for d in names):
+        ap.error(f"--densities {args.densities!r}: use some of {', '.join(highway.DENSITIES)}")
+    for flag in ("seeds", "execute", "replan_iters", "workers"):
+        if getattr(args, flag) <= 0:
+            ap.error(f"--{flag.replace('_', '-')} must be positive")
+    if not (np.isfinite(args.duration) and args.duration > 0):
+        ap.error("--duration must be a positive, finite number of seconds")
+    if args.execute > 50:
+        ap.error("--execute must be at most the horizon (50 steps)")
+    if problem := atomic.unwritable(Path(args.out)):
+        ap.error(f"--out: cannot write to {args.out} ({problem}); pass a writable folder")
+    try:
+        import highway_env  # noqa: F401
+    except ImportError:
+        ap.error('highway-env is not installed: pip install -e ".[highway]"')
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    benchmark(parse(argv))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
