@@ -26,7 +26,14 @@ from pathlib import Path
 import numpy as np
 
 from stgjax import atomic
-from stgjax.cosim_report import PLANNERS, markdown, stress_markdown, summarize
+from stgjax.cosim_report import (
+    BOX_METRICS,
+    PLANNERS,
+    box_values,
+    markdown,
+    stress_markdown,
+    summarize,
+)
 
 STRESS = ("brake", "cut_in")
 STRESS_AT = 5.0  # s into the run: the events are armed from then on
@@ -200,23 +207,8 @@ def _figures(results, named, animated, densities, args, out) -> None:
     import stgjax
     from stgjax import viz
 
-    values = {
-        d: {
-            p: {
-                m: np.asarray([r[m] for r in results if r["density"] == d
-                               and r["planner"] == p and not r.get("error")], float)
-                for m in ("progress", "discomfort", "time_in_safety_gap")
-            }
-            for p in PLANNERS
-        }
-        for d in densities
-    }  # fmt: skip
-    metrics = (
-        ("progress", "Progress [m]"),
-        ("discomfort", "Discomfort [m/s³]"),
-        ("time_in_safety_gap", "Time inside a lead's safe distance [s]"),
-    )
-    viz.save(viz.box_plots(values, metrics=metrics), out / "closed_loop_boxplots.png")
+    plots = viz.box_plots(box_values(results, densities), metrics=BOX_METRICS)
+    viz.save(plots, out / "closed_loop_boxplots.png")
     for d, name in animated.items():
         r = named.get(name)
         if r and not r.get("error") and "trajectory" in r:
@@ -267,6 +259,27 @@ def benchmark(args: argparse.Namespace) -> dict:
     return report
 
 
+def add_loop_arguments(ap: argparse.ArgumentParser, duration: float, out: str) -> None:
+    """The closed-loop benchmarks' shared flags: duration, execute, replan
+    iterations, workers, out."""
+    ap.add_argument("--duration", type=float, default=duration, help="simulated seconds per run")
+    ap.add_argument("--execute", type=int, default=5, help="plan steps executed per replan")
+    ap.add_argument("--replan-iters", type=int, default=5, help="warm STG optimiser steps")
+    ap.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 2), help="processes")
+    ap.add_argument("--out", default=out, help="report folder")
+
+
+def check_loop_arguments(ap: argparse.ArgumentParser, args, counts: tuple[str, ...]) -> None:
+    """Names a shared flag (or one of ``counts``) out of range."""
+    for flag in (*counts, "execute", "replan_iters", "workers"):
+        if getattr(args, flag) <= 0:
+            ap.error(f"--{flag.replace('_', '-')} must be positive")
+    if not (np.isfinite(args.duration) and args.duration > 0):
+        ap.error("--duration must be a positive, finite number of seconds")
+    if args.execute > 50:
+        ap.error("--execute must be at most the horizon (50 steps)")
+
+
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
     from stgjax.scenarios import DENSITIES
 
@@ -281,11 +294,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         "--pool", type=int, default=100, help="scenarios per density to pick the --n from"
     )
     ap.add_argument("--seed", type=int, default=0, help="scenario seed")
-    ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run")
-    ap.add_argument("--execute", type=int, default=5, help="plan steps executed per replan")
-    ap.add_argument("--replan-iters", type=int, default=5, help="warm STG optimiser steps")
-    ap.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 2), help="processes")
-    ap.add_argument("--out", default="results/closed_loop", help="report folder")
+    add_loop_arguments(ap, duration=20.0, out="results/closed_loop")
     ap.add_argument(
         "--cache", default=None, help="scenario cache (None: $STGJAX_CACHE or ~/.cache/stgjax)"
     )
@@ -301,13 +310,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     for d in args.densities.split(","):
         if d.strip() and d.strip() not in DENSITIES:
             ap.error(f"--densities: unknown density {d!r}; use {', '.join(DENSITIES)}")
-    for flag in ("n", "pool", "execute", "replan_iters", "workers"):
-        if getattr(args, flag) <= 0:
-            ap.error(f"--{flag.replace('_', '-')} must be positive")
-    if not (np.isfinite(args.duration) and args.duration > 0):
-        ap.error("--duration must be a positive, finite number of seconds")
-    if args.execute > 50:
-        ap.error("--execute must be at most the horizon (50 steps)")
+    check_loop_arguments(ap, args, ("n", "pool"))
     from stgjax.scenarios import cache_dir
 
     for flag, folder in (("--out", Path(args.out)), ("--cache", cache_dir(args.cache))):

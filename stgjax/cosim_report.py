@@ -104,3 +104,26 @@ def stress_markdown(results: list[dict]) -> str:
                 f"{med('emergency_steps')} | {med('failsafes')} |"
             )
     return "\n".join(lines) + "\n"
+
+
+BOX_METRICS = (
+    ("progress", "Progress [m]"),
+    ("discomfort", "Discomfort [m/s³]"),
+    ("time_in_safety_gap", "Time inside a lead's safe distance [s]"),
+)
+
+
+def box_values(results: list[dict], densities, planners=PLANNERS) -> dict:
+    """density -> planner -> metric -> (runs,) values of ``BOX_METRICS`` for
+    ``viz.box_plots``, the failed runs left out."""
+    return {
+        d: {
+            p: {
+                m: np.asarray([r[m] for r in results if r["density"] == d
+                               and r["planner"] == p and not r.get("error")], float)
+                for m, _ in BOX_METRICS
+            }
+            for p in planners
+        }
+        for d in densities
+    }  # fmt: skip

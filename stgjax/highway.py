@@ -8,7 +8,7 @@ lanes with MOBIL, and they see the ego (they brake behind it, they let it
 in). ``run`` steps the road at 10 Hz (``simulation_frequency``), moves the
 ego to the controller's commanded position every step (position, heading,
 speed: the way ``cosim`` moves SUMO's ego), and records what it observed
-(``runs.Recorder``), so that ``runs.score`` scores it as it scores SUMO runs.
+(``runs.LiveWorld``), so that ``runs.score`` scores it as it scores SUMO runs.
 Planners: ``"STG"``, ``"MFP"``, ``"IDM"`` (highway-env's own IDM/MOBIL
 driver drives the ego: the reference), or a function ``Scenario -> (N+1, 2)``.
 
@@ -86,7 +86,7 @@ def template(env: Any, cfg: PlannerConfig) -> Scenario:
     )
 
 
-class HighwayWorld(runs.Recorder):
+class HighwayWorld(runs.LiveWorld):
     """A ``control.World`` of a highway-env road; with ``drives_itself`` its
     own IDM/MOBIL driver keeps the ego."""
 
@@ -148,15 +148,6 @@ class HighwayWorld(runs.Recorder):
             self.ended = "end of road"
             return True
         return False
-
-    def scene(self, ego: np.ndarray, ego_accel: np.ndarray) -> Scenario | None:
-        if self.ended_at(ego):
-            return None
-        o = self.observations[-1]
-        accel = runs.measured_accel(self.observations, o, self.cfg.dt)
-        return builders.scene_at(
-            self.template, ego, ego_accel, o.sd, o.along, accel, o.size, self.predictor
-        )
 
     def advance(self, command: control.Command | None) -> bool:
         """One road step (every driver acts, then moves); False once the ego crashed."""

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from stgjax import atomic
-from stgjax.cosim_bench import finished, run_jobs
-from stgjax.cosim_report import markdown, summarize
+from stgjax.cosim_bench import add_loop_arguments, check_loop_arguments, finished, run_jobs
+from stgjax.cosim_report import BOX_METRICS, box_values, markdown, summarize
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,23 +92,8 @@ def benchmark(args: argparse.Namespace) -> dict:
     atomic.write_text(out / "highway.md", text)
     report = {"config": vars(args), "wall_s": wall, "summary": summary, "runs": results}
     atomic.write_text(out / "highway.json", json.dumps(report, indent=1))
-    values = {
-        d: {
-            p: {
-                m: np.asarray([r[m] for r in results if r["density"] == d
-                               and r["planner"] == p and not r.get("error")], float)
-                for m in ("progress", "discomfort", "time_in_safety_gap")
-            }
-            for p in highway.PLANNERS
-        }
-        for d in densities
-    }  # fmt: skip
-    metrics = (
-        ("progress", "Progress [m]"),
-        ("discomfort", "Discomfort [m/s³]"),
-        ("time_in_safety_gap", "Time inside a lead's safe distance [s]"),
-    )
-    viz.save(viz.box_plots(values, metrics=metrics), out / "highway_boxplots.png")
+    plots = viz.box_plots(box_values(results, densities, highway.PLANNERS), metrics=BOX_METRICS)
+    viz.save(plots, out / "highway_boxplots.png")
     print(text)
     print(f"wrote {out / 'highway.md'}, {out / 'highway.json'} and the box plots; {wall:.0f} s")
     return report
@@ -124,22 +109,12 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     )
     ap.add_argument("--densities", default="low,medium,high", help="comma list")
     ap.add_argument("--seeds", type=int, default=5, help="highway-v0 seeds 0..N-1 per density")
-    ap.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run")
-    ap.add_argument("--execute", type=int, default=5, help="plan steps executed per replan")
-    ap.add_argument("--replan-iters", type=int, default=5, help="warm STG optimiser steps")
-    ap.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 2), help="processes")
-    ap.add_argument("--out", default="results/highway", help="report folder")
+    add_loop_arguments(ap, duration=30.0, out="results/highway")
     args = ap.parse_args(argv)
     names = [d.strip() for d in args.densities.split(",") if d.strip()]
     if not names or any(d not in highway.DENSITIES for d in names):
         ap.error(f"--densities {args.densities!r}: use some of {', '.join(highway.DENSITIES)}")
-    for flag in ("seeds", "execute", "replan_iters", "workers"):
-        if getattr(args, flag) <= 0:
-            ap.error(f"--{flag.replace('_', '-')} must be positive")
-    if not (np.isfinite(args.duration) and args.duration > 0):
-        ap.error("--duration must be a positive, finite number of seconds")
-    if args.execute > 50:
-        ap.error("--execute must be at most the horizon (50 steps)")
+    check_loop_arguments(ap, args, ("seeds",))
     if problem := atomic.unwritable(Path(args.out)):
         ap.error(f"--out: cannot write to {args.out} ({problem}); pass a writable folder")
     try:

@@ -1,6 +1,6 @@
 """A closed-loop run in a live world (SUMO: ``cosim``; highway-env:
 ``highway``): what a world observes each step (``Observation``) and records
-(``Recorder``), the run it makes with the controller's decisions (``Run``,
+(``LiveWorld``), the run it makes with the controller's decisions (``Run``,
 ``pack``), and its scores (``score``).
 
 "Lead" and "safe distance" are ``stgjax.safety``'s everywhere here, as in the
@@ -10,6 +10,7 @@ planner and its feasibility test.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
@@ -86,10 +87,19 @@ def conflict(obs: Observation, ego_size, scenario: Scenario, cfg: PlannerConfig)
     return bool(overlap or np.any(lead & inside))
 
 
-class Recorder:
-    """What a live world saw, step by step: its observations, the positions
-    commanded, its own collision flag, whether the ego met a real conflict
-    (``conflict``), scripted events and why the run ended."""
+class LiveWorld:
+    """The base of a ``control.World`` of a live simulator: what it saw, step
+    by step (its observations, the positions commanded, its own collision
+    flag, whether the ego met a real conflict (``conflict``), scripted events,
+    why the run ended), and the scene from its last observation (``scene``).
+
+    A subclass sets ``template`` (the road's ``Scenario``), ``predictor`` and
+    ``cfg``, and implements ``ended_at(ego) -> bool`` and ``advance``.
+    """
+
+    template: Scenario
+    predictor: Any
+    cfg: PlannerConfig
 
     def __init__(self, first: Observation):
         self.observations = [first]
@@ -106,6 +116,23 @@ class Recorder:
         self.commanded.append(obs.ego_sd if target is None else target)
         self.collided.append(collided)
         self.conflict.append(met)
+
+    def ended_at(self, ego: np.ndarray) -> bool:
+        raise NotImplementedError
+
+    def scene(self, ego: np.ndarray, ego_accel: np.ndarray) -> Scenario | None:
+        """``control.World.scene``: the actors of the last observation (their
+        acceleration measured over ``ACCEL_WINDOW``), predicted; None once
+        ``ended_at(ego)``."""
+        from stgjax import builders
+
+        if self.ended_at(ego):
+            return None
+        o = self.observations[-1]
+        accel = measured_accel(self.observations, o, self.cfg.dt)
+        return builders.scene_at(
+            self.template, ego, ego_accel, o.sd, o.along, accel, o.size, self.predictor
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,8 +189,8 @@ class Run:
     ended: str
 
 
-def pack(name: str, dt: float, world: Recorder, trace: control.Trace | None) -> Run:
-    """A ``Run`` from what a world recorded (``Recorder``) and the controller
+def pack(name: str, dt: float, world: LiveWorld, trace: control.Trace | None) -> Run:
+    """A ``Run`` from what a world recorded (``LiveWorld``) and the controller
     decided (None where the world drove its own ego)."""
     obs = world.observations
     all_ids = tuple(sorted({i for o in obs for i in o.ids}))

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stgjax import builders, control, frenet, predict, runs
+from stgjax import control, frenet, predict, runs
 from stgjax.config import PlannerConfig
 from stgjax.types import Scenario
 
@@ -208,11 +208,11 @@ def _move_ego(ego_id: str, target: np.ndarray, vel: np.ndarray, path, ego_len: f
     libsumo.vehicle.setSpeed(ego_id, float(np.hypot(*vel)))
 
 
-class SumoWorld(runs.Recorder):
+class SumoWorld(runs.LiveWorld):
     """A ``control.World`` of the libsumo simulation loaded in this process,
     the ego ``ego_id`` in it (``cosim.run`` loads it).
 
-    Each step it records what it observed (``runs.Recorder``: SUMO's
+    Each step it records what it observed (``runs.LiveWorld``: SUMO's
     collisions among it), and applies the scripted ``events`` before SUMO's
     step.
     """
@@ -235,6 +235,7 @@ class SumoWorld(runs.Recorder):
         libsumo.vehicle.subscribeContext(ego_id, c.CMD_GET_VEHICLE_VARIABLE, around, variables)
         libsumo.vehicle.subscribe(ego_id, variables)
         self.ego_id, self.scenario, self.cfg, self.predictor = ego_id, scenario, cfg, predictor
+        self.template = scenario
         path = scenario.reference_path
         self.path = path
         self.path_end = float(np.asarray(path.s)[np.asarray(path.valid)][-1])
@@ -245,7 +246,7 @@ class SumoWorld(runs.Recorder):
         super().__init__(self.obs)
         self.events = self.script.records
 
-    def _end(self, ego: np.ndarray) -> bool:
+    def ended_at(self, ego: np.ndarray) -> bool:
         """The ego's horizon would run past the road's end, or SUMO dropped it."""
         import libsumo
 
@@ -255,15 +256,6 @@ class SumoWorld(runs.Recorder):
             self.ended = "end of road"
             return True
         return False
-
-    def scene(self, ego: np.ndarray, ego_accel: np.ndarray) -> Scenario | None:
-        if self._end(ego):
-            return None
-        o = self.obs
-        accel = runs.measured_accel(self.observations, o, self.cfg.dt)
-        return builders.scene_at(
-            self.scenario, ego, ego_accel, o.sd, o.along, accel, o.size, self.predictor
-        )
 
     def advance(self, command: control.Command | None) -> bool:
         """One SUMO step with the ego at ``command.target`` (None: SUMO drives it)."""
@@ -290,5 +282,5 @@ class SumoWorld(runs.Recorder):
         """SUMO drives its own ego (SL2015) for up to ``steps`` steps."""
         for _ in range(steps):
             o = self.obs
-            if self._end(np.array([*o.ego_sd, o.ego_speed, 0.0])) or not self.advance(None):
+            if self.ended_at(np.array([*o.ego_sd, o.ego_speed, 0.0])) or not self.advance(None):
                 return
