@@ -38,6 +38,81 @@ def _array(name: str, value: Any, shape: tuple[int, ...] | None = None) -> np.nd
     return out
 
 
+def _actor_arrays(actors, actor_speed, actor_size, actor_valid, n1: int, dt: float, max_actors):
+    """``make_scenario``'s actor arguments, coerced and checked (unpadded)."""
+    if actors is None:
+        actors = np.zeros((n1, 0, 2))
+    actors = _array("actors", actors)
+    if actors.ndim != 3 or actors.shape[0] != n1 or actors.shape[2] != 2:
+        raise ValueError(f"actors has shape {actors.shape}, expected ({n1}, n_actors, 2)")
+    n = actors.shape[1]
+    if n > max_actors:
+        raise ValueError(
+            f"actors holds {n} actors, more than the padding budget max_actors={max_actors}: "
+            "raise max_actors or drop distant actors"
+        )
+    if actor_valid is None:
+        actor_valid = np.ones((n1, n), bool)
+    actor_valid = np.asarray(actor_valid)
+    if actor_valid.dtype != np.bool_:
+        raise TypeError(
+            f"actor_valid has dtype {actor_valid.dtype}; it is a mask and must be bool "
+            "(e.g. np.isfinite(x) or an explicit .astype(bool))"
+        )
+    if actor_valid.shape != (n1, n):
+        raise ValueError(f"actor_valid has shape {actor_valid.shape}, expected {(n1, n)}")
+    if actor_speed is None:
+        actor_speed = np.gradient(actors[..., 0], axis=0) / dt
+    actor_speed = _array("actor_speed", actor_speed, (n1, n))
+    if actor_size is None:
+        actor_size = np.tile(DEFAULT_CAR_SIZE, (n, 1))
+    actor_size = _array("actor_size", actor_size, (n, 2))
+    return actors, actor_speed, actor_size, actor_valid
+
+
+def _padded(actors, actor_speed, actor_size, actor_valid, max_actors: int) -> dict:
+    """The actor fields of a ``Scenario``, padded to ``max_actors`` slots (empty
+    slots zero, default-sized, invalid)."""
+    n1, n = actor_valid.shape
+    pad = max_actors - n
+    valid = np.pad(actor_valid, ((0, 0), (0, pad)))
+    actors_p = np.where(valid[..., None], np.concatenate([actors, np.zeros((n1, pad, 2))], 1), 0.0)
+    speed = np.pad(np.where(actor_valid, actor_speed, 0.0), ((0, 0), (0, pad)))
+    size = np.concatenate([actor_size, np.tile(DEFAULT_CAR_SIZE, (pad, 1))])
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    return dict(
+        actors=f32(actors_p), actor_speed=f32(speed), actor_valid=jnp.asarray(valid),
+        actor_size=f32(size),
+    )  # fmt: skip
+
+
+def _path(reference_path) -> frenet.ReferencePath:
+    """A ``ReferencePath``: as given, from a (P, 2) polyline, or by default a
+    straight line along x from -500 to 2000 m (SUMO's scenarios)."""
+    if reference_path is None:
+        reference_path = np.array([[-500.0, 0.0], [2000.0, 0.0]])
+    if not isinstance(reference_path, frenet.ReferencePath):
+        reference_path = frenet.ReferencePath.from_polyline(reference_path)
+    return reference_path
+
+
+def _road(lane_centers, lane_width, task, max_lanes: int) -> tuple[np.ndarray, float, int]:
+    """``make_scenario``'s lanes and task, coerced and checked."""
+    lane_centers = _array("lane_centers", lane_centers)
+    if lane_centers.ndim != 1 or not 1 <= lane_centers.size <= max_lanes:
+        raise ValueError(f"lane_centers must hold 1..{max_lanes} lane centres [m]")
+    if not np.all(np.isfinite(lane_centers)):
+        raise ValueError("lane_centers contains NaN or inf")
+    lane_width = float(_array("lane_width", lane_width, ()))
+    if isinstance(task, str):
+        if task not in TASKS:
+            raise ValueError(f"task={task!r}: use one of {sorted(TASKS)}")
+        task = TASKS[task]
+    if task not in TASKS.values():
+        raise ValueError(f"task={task}: use 0 (DTT) or 1 (FSPS)")
+    return lane_centers, lane_width, task
+
+
 def make_scenario(
     ego: Sequence[float],
     actors: np.ndarray | None = None,
@@ -71,8 +146,7 @@ def make_scenario(
         difference of ``actors[..., 0]``.
       actor_size: (n, 2) (length, width) [m]; default 4.5 x 1.8 m.
       actor_valid: (N+1, n) bool; default: all True.
-      ego_accel: (2,) initial (s_ddot, d_ddot) [m/s^2].
-      ego_size: (2,) (length, width) [m].
+      ego_accel: (2,) initial (s_ddot, d_ddot) [m/s^2]; ego_size: (2,) [m].
       lane_centers: d of every lane centre [m]; the road spans the lanes'
         outer edges.
       lane_width: [m].
@@ -101,53 +175,15 @@ def make_scenario(
         raise ValueError(f"dt={dt} must be a positive time step in s")
     n1 = horizon + 1
     ego = _array("ego", ego, (4,))
-    if actors is None:
-        actors = np.zeros((n1, 0, 2))
-    actors = _array("actors", actors)
-    if actors.ndim != 3 or actors.shape[0] != n1 or actors.shape[2] != 2:
-        raise ValueError(f"actors has shape {actors.shape}, expected ({n1}, n_actors, 2)")
-    n = actors.shape[1]
-    if n > max_actors:
-        raise ValueError(
-            f"actors holds {n} actors, more than the padding budget max_actors={max_actors}: "
-            "raise max_actors or drop distant actors"
-        )
-    if actor_valid is None:
-        actor_valid = np.ones((n1, n), bool)
-    actor_valid = np.asarray(actor_valid)
-    if actor_valid.dtype != np.bool_:
-        raise TypeError(
-            f"actor_valid has dtype {actor_valid.dtype}; it is a mask and must be bool "
-            "(e.g. np.isfinite(x) or an explicit .astype(bool))"
-        )
-    if actor_valid.shape != (n1, n):
-        raise ValueError(f"actor_valid has shape {actor_valid.shape}, expected {(n1, n)}")
-    if actor_speed is None:
-        actor_speed = np.gradient(actors[..., 0], axis=0) / dt
-    actor_speed = _array("actor_speed", actor_speed, (n1, n))
-    if actor_size is None:
-        actor_size = np.tile(DEFAULT_CAR_SIZE, (n, 1))
-    actor_size = _array("actor_size", actor_size, (n, 2))
+    actors, actor_speed, actor_size, actor_valid = _actor_arrays(
+        actors, actor_speed, actor_size, actor_valid, n1, dt, max_actors
+    )
     ego_accel = _array("ego_accel", ego_accel, (2,))
     ego_size = _array("ego_size", ego_size, (2,))
-    lane_centers = _array("lane_centers", lane_centers)
-    if lane_centers.ndim != 1 or not 1 <= lane_centers.size <= max_lanes:
-        raise ValueError(f"lane_centers must hold 1..{max_lanes} lane centres [m]")
-    if not np.all(np.isfinite(lane_centers)):
-        raise ValueError("lane_centers contains NaN or inf")
-    lane_width = float(_array("lane_width", lane_width, ()))
+    lane_centers, lane_width, task = _road(lane_centers, lane_width, task, max_lanes)
     if limits is None:
         limits = Limits.create()
-    if isinstance(task, str):
-        if task not in TASKS:
-            raise ValueError(f"task={task!r}: use one of {sorted(TASKS)}")
-        task = TASKS[task]
-    if task not in TASKS.values():
-        raise ValueError(f"task={task}: use 0 (DTT) or 1 (FSPS)")
-    if reference_path is None:
-        reference_path = np.array([[-500.0, 0.0], [2000.0, 0.0]])
-    if not isinstance(reference_path, frenet.ReferencePath):
-        reference_path = frenet.ReferencePath.from_polyline(reference_path)
+    reference_path = _path(reference_path)
     if sl2015 is None:
         sl2015_arr, sl2015_valid = np.repeat(ego[None, :2], n1, axis=0), False
     else:
@@ -157,18 +193,12 @@ def make_scenario(
     d_lower = lane_centers.min() - half + ego_size[1] / 2
     d_upper = lane_centers.max() + half - ego_size[1] / 2
 
-    pad = max_actors - n
-    actors_p = np.concatenate([actors, np.zeros((n1, pad, 2))], axis=1)
-    actors_p = np.where(np.pad(actor_valid, ((0, 0), (0, pad)))[..., None], actors_p, 0.0)
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     scenario = Scenario(
         ego=f32(ego),
         ego_accel=f32(ego_accel),
         ego_size=f32(ego_size),
-        actors=f32(actors_p),
-        actor_speed=f32(np.pad(np.where(actor_valid, actor_speed, 0.0), ((0, 0), (0, pad)))),
-        actor_valid=jnp.asarray(np.pad(actor_valid, ((0, 0), (0, pad)))),
-        actor_size=f32(np.concatenate([actor_size, np.tile(DEFAULT_CAR_SIZE, (pad, 1))])),
+        **_padded(actors, actor_speed, actor_size, actor_valid, max_actors),
         d_lower=f32(d_lower),
         d_upper=f32(d_upper),
         lane_width=f32(lane_width),

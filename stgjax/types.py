@@ -195,7 +195,8 @@ class Scenario:
     def validate(self) -> Scenario:
         """Checks shapes, finiteness and sizes on the host; returns self.
 
-        Works for one scenario and for a batch (any leading axes).
+        Works for one scenario and for a batch (any leading axes). A flat list
+        of checks, one rule each, in the order of the fields: long by design.
 
         Raises:
           ValueError: naming the field at fault.
@@ -248,17 +249,9 @@ class Scenario:
                 "mask and must be bool (e.g. np.isfinite(x) or an explicit .astype(bool))"
             )
         valid = np.asarray(self.actor_valid, bool)
-        for name in (
-            "ego",
-            "ego_accel",
-            "ego_size",
-            "actor_speed",
-            "actor_size",
-            "d_lower",
-            "d_upper",
-            "lane_width",
-            "sl2015",
-        ):
+        finite = ("ego", "ego_accel", "ego_size", "actor_speed", "actor_size", "d_lower",
+                  "d_upper", "lane_width", "sl2015")  # fmt: skip
+        for name in finite:
             value = np.asarray(getattr(self, name))
             if name == "actor_speed":
                 value = np.where(valid, value, 0.0)
@@ -403,6 +396,3 @@ class Metrics:
     max_accel_long: jax.Array
     max_accel_lat: jax.Array
     max_jerk: jax.Array
-
-
-# --------------------------------------------------------------------------- host helpers
