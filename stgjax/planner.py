@@ -203,7 +203,8 @@ def plan_scenario(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> Pla
 
     shapes = jax.eval_shape(attempt, jnp.int32(0))
     empty = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-    empty = empty.replace(objective=jnp.float32(jnp.inf), feasible=jnp.bool_(False))
+    inf = jnp.full((), jnp.inf, shapes.objective.dtype)  # float32, or float64 under x64
+    empty = empty.replace(objective=inf, feasible=jnp.bool_(False))
     _, plan = jax.lax.while_loop(needed, again, (jnp.int32(0), empty))
     return plan
 

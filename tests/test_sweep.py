@@ -86,3 +86,13 @@ def test_gradient_with_respect_to_a_constant_through_replan_matches_finite_diffe
         fd = float((u_total(one + eps) - u_total(one - eps)) / (2 * eps))
     assert np.isfinite(grad) and grad != 0.0
     assert grad == pytest.approx(fd, rel=1e-5)
+
+
+def test_plan_runs_in_float64():
+    # plan's attempt loop starts from an infinite objective of the plan's own
+    # dtype: under x64 a float32 one was a carry of another type (TypeError)
+    with jax.enable_x64(True):
+        sc = to_float64(traffic_scenario(3))
+        p = stgjax.plan(sc, SMALL.replace(iters=3))
+        assert p.positions.dtype == jnp.float64 and p.objective.dtype == jnp.float64
+        assert np.all(np.isfinite(np.asarray(p.positions)))
