@@ -111,6 +111,7 @@ class HighwayWorld(runs.LiveWorld):
             env.vehicle.step = self._place
         self.ego = env.vehicle
         self._target: control.Command | None = None
+        self._labels: dict[Any, str] = {}
         super().__init__(self.observe())
 
     def observe(self) -> runs.Observation:
@@ -127,12 +128,18 @@ class HighwayWorld(runs.LiveWorld):
         return runs.Observation(
             ego_sd=np.array([ego.position[0], ego.position[1] - self.y0]),
             ego_speed=float(ego.speed * np.cos(ego.heading)),
-            ids=[str(id(v)) for v in others],
+            ids=[self._label(v) for v in others],
             sd=sd,
             along=np.asarray(along, np.float64).reshape(-1),
             accel=np.asarray(accel, np.float64).reshape(-1),
             size=np.asarray([(v.LENGTH, v.WIDTH) for v in others]).reshape(-1, 2),
         )
+
+    def _label(self, vehicle: Any) -> str:
+        """A vehicle's id for the run's record, stable for the whole run."""
+        if vehicle not in self._labels:
+            self._labels[vehicle] = f"v{len(self._labels)}"
+        return self._labels[vehicle]
 
     def _place(self, dt: float) -> None:
         """The ego's step inside the road's: to the commanded position."""

@@ -53,7 +53,7 @@ def _with_follower(decel):
     start = np.array([*o.ego_sd, o.ego_speed, 0.0])
     controller = control.Controller(_speed_profile(decel), SMALL, execute=5)
     control.run(world, controller, start, np.zeros(2), 40)
-    return runs.pack(controller.name, DT, world, None), str(id(follower))
+    return runs.pack(controller.name, DT, world, None), world._label(follower)
 
 
 @pytest.mark.slow
