@@ -31,6 +31,7 @@ from stgjax.cosim_report import (
     PLANNERS,
     box_values,
     markdown,
+    paired_markdown,
     stress_markdown,
     summarize,
 )
@@ -245,6 +246,7 @@ def benchmark(args: argparse.Namespace) -> dict:
             "(brake), or a car in the next lane cuts in 5-8 m ahead (cut_in)."
         )
     text = markdown(summary, header) + ("\n" + stress_markdown(results) if args.stress else "")
+    text += "\n## STG against MFP, run by run\n\n" + paired_markdown(results)
     atomic.write_text(out / "closed_loop.md", text)
     slim = [{k: v for k, v in r.items() if k != "trajectory"} for r in results]
     report = {"config": vars(args), "wall_s": wall, "summary": summary, "runs": slim}

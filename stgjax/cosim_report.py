@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from stgjax import stats
+
 PLANNERS = ("STG", "MFP", "SL2015")
 COLUMNS = (  # (metric, header, digits); nuPlan's name in brackets where it means the same
     ("collision_sim", "collisions (simulator)", None),
@@ -127,3 +129,42 @@ def box_values(results: list[dict], densities, planners=PLANNERS) -> dict:
         }
         for d in densities
     }  # fmt: skip
+
+
+PAIRED = (  # (metric, header, higher is better)
+    ("progress", "progress [m]", True),
+    ("discomfort", "discomfort [m/s³]", False),
+    ("max_accel_long", "max accel long [m/s²]", False),
+    ("time_in_safety_gap", "time inside a lead's safe distance [s]", False),
+)
+
+
+def paired_markdown(results: list[dict], a: str = "STG", b: str = "MFP") -> str:
+    """Per density and metric, ``a`` against ``b`` run by run (the same
+    scenario and event): the median of a - b with its 95% bootstrap interval,
+    the Wilcoxon signed-rank p-value, the share of runs where ``a`` is
+    better (with its Wilson interval) and where it is worse (ties are
+    neither)."""
+    lines = [
+        f"| density | metric | runs | {a} - {b} median [95% CI] | Wilcoxon p | {a} better in "
+        f"| {a} worse in |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    ok = [r for r in results if not r.get("error")]
+    key = lambda r: (r["density"], r["index"], r.get("stress"))  # noqa: E731
+    mine = {key(r): r for r in ok if r["planner"] == a}
+    theirs = {key(r): r for r in ok if r["planner"] == b}
+    both = sorted(set(mine) & set(theirs), key=str)
+    for density in dict.fromkeys(k[0] for k in both):
+        keys = [k for k in both if k[0] == density]
+        for metric, header, higher in PAIRED:
+            x = np.asarray([mine[k][metric] for k in keys], float)
+            y = np.asarray([theirs[k][metric] for k in keys], float)
+            sign = -1.0 if higher else 1.0  # stats.paired counts the lower as better
+            cmp, diff = stats.paired(sign * x, sign * y), stats.median_ci(x - y)
+            p = "-" if cmp["p"] is None else f"{cmp['p']:.2g}"
+            win = "-" if cmp["win"] is None else "{:.0%} [{:.0%}, {:.0%}]".format(*cmp["win"])
+            span = "-" if diff is None else "{:.2f} [{:.2f}, {:.2f}]".format(*diff)
+            worse = f"{np.mean(sign * x > sign * y):.0%}"
+            lines.append(f"| {density} | {header} | {len(keys)} | {span} | {p} | {win} | {worse} |")
+    return "\n".join(lines) + "\n"

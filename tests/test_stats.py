@@ -43,3 +43,25 @@ def test_key_spread_by_hand():
     assert r["spread"][0] == 1.0  # spreads 1, 0, 2
     assert r["median"] == [3.0, 2.0]
     assert r["below_mfp"] == pytest.approx([1 / 3, 1 / 3])  # 1 < 1.5; 1 < 2
+
+
+def test_closed_loop_pairs_runs_of_one_scenario_by_hand():
+    from stgjax import cosim_report
+
+    def run(planner, index, progress, gap):
+        return dict(planner=planner, density="low", index=index, stress=None, progress=progress,
+                    discomfort=1.0, max_accel_long=2.0, time_in_safety_gap=gap)  # fmt: skip
+
+    runs = [run("STG", 0, 10.0, 0.0), run("STG", 1, 20.0, 0.5), run("STG", 2, 30.0, 0.0),
+            run("MFP", 0, 9.0, 0.0), run("MFP", 1, 22.0, 0.0), run("MFP", 2, 27.0, 0.0),
+            run("MFP", 3, 50.0, 0.0)]  # fmt: skip
+    table = cosim_report.paired_markdown(runs).splitlines()[2:]
+    rows = {line.split("|")[2].strip(): line for line in table}
+    # progress differences 1, -2, 3 (MFP's scenario 3 has no STG run): median 1,
+    # STG farther in 2 of 3 runs, shorter in 1 of 3
+    cells = [c.strip() for c in rows["progress [m]"].split("|")]
+    assert cells[3] == "3" and cells[4].startswith("1.00 [") and cells[6].startswith("67%")
+    assert cells[7] == "33%"
+    # time inside: 0.5 s more in one run, tied in two: better in none, worse in 1 of 3
+    cells = [c.strip() for c in rows["time inside a lead's safe distance [s]"].split("|")]
+    assert cells[6].startswith("0%") and cells[7] == "33%"
