@@ -6,7 +6,8 @@ simulation step (``dt``) with the scene of that moment (``step(state,
 scene) -> (state, Command)``); its ``State`` is an explicit pytree, so any
 loop can step it. ``run(world, controller, ...)`` is that loop for any
 ``World`` (a replay of a recording, ``closed_loop.drive``; SUMO,
-``cosim.run``): both drive through one implementation.
+``cosim.run``; highway-env, ``highway.run``): all three drive through one
+implementation.
 
 What a step decides, in order:
 
