@@ -222,6 +222,10 @@ class PlannerConfig:
       safety: the safe distance to a lead (``stgjax.safety``): ``"rss"``
         (default: the RSS distance with a response time and braking margins)
         or ``"paper"`` (Routine 1's constant s_safe).
+      safety_margin: [m] the planner's Routine 1 sees every gap (to the lead
+        and to the follower) this much shorter, so its plans keep the margin
+        beyond the safe distance; the feasibility test and the scores keep
+        the plain distance. 0 (default): the rule as it is.
       model, potential, optimiser, tolerance: nested settings.
     """
 
@@ -232,6 +236,7 @@ class PlannerConfig:
     comfort: float = 2e-3
     path_weight: float = 0.5
     safety: Literal["rss", "paper"] = "rss"
+    safety_margin: float = 0.0
     model: ModelConfig = ModelConfig()
     potential: PotentialConfig = PotentialConfig()
     optimiser: OptimiserConfig = OptimiserConfig()
@@ -257,6 +262,8 @@ class PlannerConfig:
         _positive(self, "path_weight", minimum=0.0)
         if self.jerk_max is not None and not (np.isfinite(self.jerk_max) and self.jerk_max > 0):
             raise ValueError(f"PlannerConfig.jerk_max={self.jerk_max} must be > 0 m/s^3 or None")
+        if not (np.isfinite(self.safety_margin) and self.safety_margin >= 0):
+            raise ValueError(f"PlannerConfig.safety_margin={self.safety_margin} must be >= 0 m")
         if self.safety not in ("rss", "paper"):
             raise ValueError(f"PlannerConfig.safety={self.safety!r}: use 'rss' or 'paper'")
         if self.virtual_nodes not in ("kinematic", "paper"):

@@ -60,7 +60,9 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
     the lead's speed caps the window and braking may double), so within
     ``tolerance.gap`` of that edge a step keeps the limits of either side:
     float32 rounding of the positions (s measured from the ego or not) must
-    not decide feasibility.
+    not decide feasibility. With ``PlannerConfig.safety_margin`` a step may
+    also keep the limits the planner applied (every gap shorter by it: inside
+    the margin it may brake harder).
     """
     vel, acc, _ = kinematics(positions, scenario, cfg.dt)
     tol = cfg.tolerance
@@ -81,6 +83,8 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
         limits_bad = bad(pos, v, act, spd, val, v_next, a_next, 0.0) & bad(
             pos, v, act, spd, val, v_next, a_next, tol.gap
         )
+        if cfg.safety_margin:  # or the limits the planner applied, gaps shortened by it
+            limits_bad &= bad(pos, v, act, spd, val, v_next, a_next, -cfg.safety_margin)
         road_bad = (pos_next[1] < scenario.d_lower - tol.road) | (
             pos_next[1] > scenario.d_upper + tol.road
         )

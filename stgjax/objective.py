@@ -100,11 +100,13 @@ def rollout_sown(
     without)."""
     net = STGNet(cfg.model)
     reach_s = potentials.reach(scenario)
+    # the planner's margin beyond the safe distances (none: the same program as before)
+    margin = {"slack": -cfg.safety_margin} if cfg.safety_margin else {}
 
     def step(state, xs):
         act, spd, val, act_next, val_next, probe = xs
         c = behavior.constraints_at(
-            state[:2], act, spd, val, scenario, ego_speed=state[2], rule=cfg.safety
+            state[:2], act, spd, val, scenario, ego_speed=state[2], rule=cfg.safety, **margin
         )
         v_s, v_d = graph.virtual_nodes(state, c, scenario, cfg)
         g = graph.build_graph(state[:4], act_next, val_next, v_s, v_d, cfg.dt)

@@ -131,20 +131,23 @@ def test_every_feasible_trajectory_ends_outside_the_safe_distance():
             assert gap_n >= float(safety.safe_distance(v_n, v_lead, sc.limits)) - 0.05
 
 
-def test_stg_plans_end_outside_the_safe_distance_of_a_constant_velocity_lead():
+@pytest.mark.parametrize("margin", [0.0, 2.0])
+def test_stg_plans_end_outside_the_safe_distance_of_a_constant_velocity_lead(margin):
+    # with PlannerConfig.safety_margin the plans end that much farther out
+    cfg = SMALL.replace(safety_margin=margin)
     rng = np.random.default_rng(2)
     scenes = []
     for _ in range(4):
         v_lead = rng.uniform(8.0, 16.0)
         # far enough that comfort braking keeps the ego outside: the approach speed
-        hold = float(safety.safe_distance(v_lead, v_lead, stgjax.Limits.create()))
+        hold = margin + float(safety.safe_distance(v_lead, v_lead, stgjax.Limits.create()))
         s0 = hold + (20.0 - v_lead) ** 2 / 6.0 + 4.5 + rng.uniform(1.0, 30.0)
         actors, speed = constant_speed_actors([s0], [0.0], [v_lead])
         # one lane: the ego cannot leave the lead's lane
         one_lane = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], actors, speed, lane_centers=(0.0,))
         scenes.append(one_lane)
     batch = stgjax.stack(scenes)
-    plans = stgjax.plan_batch(batch, SMALL, jax.random.key(0))
+    plans = stgjax.plan_batch(batch, cfg, jax.random.key(0))
     for i, sc in enumerate(scenes):
         pos = np.asarray(plans.positions[i])
         assert bool(plans.feasible[i])
@@ -152,7 +155,8 @@ def test_stg_plans_end_outside_the_safe_distance_of_a_constant_velocity_lead():
         v_lead = float(sc.actor_speed[0, 0])
         gap_n = lead - pos[-1, 0] - 4.5
         v_n = (pos[-1, 0] - pos[-2, 0]) / 0.1
-        assert gap_n >= float(safety.safe_distance(v_n, v_lead, sc.limits)) - 0.05, i
+        want = margin + float(safety.safe_distance(v_n, v_lead, sc.limits))
+        assert gap_n >= want - 0.05, (i, gap_n, want)
 
 
 def test_the_fail_safe_brakes_in_lane_when_no_plan_is_feasible():

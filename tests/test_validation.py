@@ -80,6 +80,8 @@ def test_limits_reject(kw, field):
         (lambda: stgjax.PlannerConfig(dt=-0.1), "dt"),
         (lambda: stgjax.PlannerConfig(horizon=0), "horizon"),
         (lambda: stgjax.PlannerConfig(virtual_nodes="exact"), "virtual_nodes"),
+        (lambda: stgjax.PlannerConfig(safety_margin=-1.0), "safety_margin"),
+        (lambda: stgjax.PlannerConfig(safety_margin=float("nan")), "safety_margin"),
         (lambda: stgjax.ModelConfig(width=30, heads=4), "width"),
         (lambda: stgjax.ModelConfig(n_virtual=1), "n_virtual"),
         (lambda: stgjax.PotentialConfig(c2=0.5), "c2"),
