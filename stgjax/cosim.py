@@ -186,8 +186,7 @@ def run(
             else:
                 libsumo.vehicle.setSpeedMode(ego_id, 0)
                 libsumo.vehicle.setLaneChangeMode(ego_id, 0)
-                o = world.obs
-                start = np.array([o.ego_sd[0], o.ego_sd[1], o.ego_speed, 0.0])
+                start = world.observed_ego()
                 trace = control.run(world, controller, start, scenario.ego_accel, steps, key)
         finally:
             libsumo.close()

@@ -200,14 +200,9 @@ def run(
     env = make_env(density, seed)
     if planner == "IDM":
         world = HighwayWorld(env, cfg, predictor, drives_itself=True)
-        for _ in range(steps):
-            o = world.observations[-1]
-            if world.ended_at(np.array([*o.ego_sd, o.ego_speed, 0.0])) or not world.advance(None):
-                break
+        world.drive_itself(steps)
         return runs.pack("IDM", cfg.dt, world, None), world.template
     controller = control.Controller(planner, cfg, execute, replan_iters)
     world = HighwayWorld(env, cfg, predictor)
-    o = world.observations[0]
-    start = np.array([o.ego_sd[0], o.ego_sd[1], o.ego_speed, 0.0])
-    trace = control.run(world, controller, start, np.zeros(2), steps, key)
+    trace = control.run(world, controller, world.observed_ego(), np.zeros(2), steps, key)
     return runs.pack(controller.name, cfg.dt, world, trace), world.template

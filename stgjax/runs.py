@@ -9,6 +9,7 @@ planner and its feasibility test.
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 from typing import Any
 
@@ -87,7 +88,7 @@ def conflict(obs: Observation, ego_size, scenario: Scenario, cfg: PlannerConfig)
     return bool(overlap or np.any(lead & inside))
 
 
-class LiveWorld:
+class LiveWorld(abc.ABC):
     """The base of a ``control.World`` of a live simulator: what it saw, step
     by step (its observations, the positions commanded, its own collision
     flag, whether the ego met a real conflict (``conflict``), scripted events,
@@ -117,8 +118,24 @@ class LiveWorld:
         self.collided.append(collided)
         self.conflict.append(met)
 
+    @abc.abstractmethod
     def ended_at(self, ego: np.ndarray) -> bool:
-        raise NotImplementedError
+        """The world cannot go on with the ego at ``ego`` (4,) (and says why in ``ended``)."""
+
+    @abc.abstractmethod
+    def advance(self, command: control.Command | None) -> bool:
+        """``control.World.advance``; None: the world drives its own ego."""
+
+    def observed_ego(self) -> np.ndarray:
+        """(4,) the ego's (s, d, v_s, 0) as last observed [m, m/s]."""
+        o = self.observations[-1]
+        return np.array([o.ego_sd[0], o.ego_sd[1], o.ego_speed, 0.0])
+
+    def drive_itself(self, steps: int) -> None:
+        """The world's own driver keeps the ego for up to ``steps`` steps."""
+        for _ in range(steps):
+            if self.ended_at(self.observed_ego()) or not self.advance(None):
+                return
 
     def scene(self, ego: np.ndarray, ego_accel: np.ndarray) -> Scenario | None:
         """``control.World.scene``: the actors of the last observation (their

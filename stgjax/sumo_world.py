@@ -277,10 +277,3 @@ class SumoWorld(runs.LiveWorld):
         )
         self.record(self.obs, None if command is None else command.target, collided, met)
         return True
-
-    def drive_itself(self, steps: int) -> None:
-        """SUMO drives its own ego (SL2015) for up to ``steps`` steps."""
-        for _ in range(steps):
-            o = self.obs
-            if self.ended_at(np.array([*o.ego_sd, o.ego_speed, 0.0])) or not self.advance(None):
-                return

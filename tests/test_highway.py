@@ -49,8 +49,7 @@ def _with_follower(decel):
     )  # fmt: skip
     env.road.vehicles.append(follower)
     world = highway.HighwayWorld(env, SMALL)
-    o = world.observations[0]
-    start = np.array([*o.ego_sd, o.ego_speed, 0.0])
+    start = world.observed_ego()
     controller = control.Controller(_speed_profile(decel), SMALL, execute=5)
     control.run(world, controller, start, np.zeros(2), 40)
     return runs.pack(controller.name, DT, world, None), world._label(follower)
