@@ -5,7 +5,8 @@ planners are compared on identical terms.
 
 Feasibility: finite positions, no collision (the ego's and a valid actor's
 rectangles, centred on their positions, overlap in (s, d) at some k >= 1) and
-no step deeper into a lead's safe distance (``distance_violations``) and
+no step deeper into a lead's safe distance, or a follower's that a lane change
+moves in front of (``distance_violations``), and
 every step k -> k+1 kinematically allowed: the speed in the reachable window
 of ``graph.longitudinal_window`` (Routine 1's window with the safety-gap speed
 ``v_gap``, intersected with its acceleration limits; a ride at the full allowed
@@ -15,6 +16,8 @@ acceleration| <= Routine 1's d_ddot_max and d within the road bounds, with
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -103,18 +106,26 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
 
 
 def distance_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> jax.Array:
-    """(N,) bool, step k -> k+1 takes the ego deeper into a lead's safe distance.
+    """(N,) bool, step k -> k+1 takes the ego deeper into a lead's safe
+    distance, or into the safe distance of a follower it moves in front of.
 
     ``safety.shortfall`` (how far inside its worst lead's safe distance the
     ego is) may not grow by more than ``tolerance.gap``: a plan cannot enter a
     lead's safe distance, by closing in or by a lateral move into another
     lane's gap, and one that starts inside (a lead cut in or braked) must
-    brake at least as fast as the shortfall would grow.
+    brake at least as fast as the shortfall would grow. The same holds for
+    ``safety.follower_shortfall`` over the actors that were not in the ego's
+    path at k = 0: a lane change may not cut in front of the target lane's
+    follower inside its safe distance.
     """
     vel, _, _ = kinematics(positions, scenario, cfg.dt)
+    a0 = scenario.actors[0]
+    in_path = safety.is_lead(
+        a0[:, 1] - positions[0, 1], scenario.ego_size[1], scenario.actor_size[:, 1]
+    )
 
-    def one(pos, v, act, spd, val):
-        return safety.shortfall(
+    def one(fn, pos, v, act, spd, val):
+        return fn(
             pos,
             v,
             scenario.ego_size,
@@ -126,10 +137,15 @@ def distance_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerCo
             cfg.safety,
         )
 
-    short = jax.vmap(one)(
-        positions, vel[:, 0], scenario.actors, scenario.actor_speed, scenario.actor_valid
+    def grows(fn, valid):
+        short = jax.vmap(functools.partial(one, fn))(
+            positions, vel[:, 0], scenario.actors, scenario.actor_speed, valid
+        )
+        return short[1:] > short[:-1] + cfg.tolerance.gap
+
+    return grows(safety.shortfall, scenario.actor_valid) | grows(
+        safety.follower_shortfall, scenario.actor_valid & ~in_path
     )
-    return short[1:] > short[:-1] + cfg.tolerance.gap
 
 
 def is_feasible(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> jax.Array:

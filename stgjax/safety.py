@@ -14,6 +14,13 @@ in the next lane is not; during a lane change the leads of both lanes count
 (the gap a lane change enters). Rear actors are defined the same way behind.
 Gaps are bumper to bumper: ``|ds| - (l_ego + l_actor) / 2``.
 
+**Followers.** A lane change also enters the gap in front of the target
+lane's follower: a plan may not move the ego into the safe distance of an
+actor behind it that was not in its path when the plan was made
+(``follower_shortfall``, the follower at its speed behind the ego at its
+own). A follower already behind the ego in its lane is its driver's to keep
+(braking would only bring it closer, accelerating is not always allowed).
+
 **Safe distance** (``rule="rss"``, the default): the RSS safe longitudinal
 distance (Shalev-Shwartz, Shammah and Shashua 2017, "On a Formal Model of
 Safe and Scalable Self-driving Cars", Definition 1) plus a standstill gap::
@@ -191,3 +198,28 @@ def shortfall(
     lead, gap = leads(ego_sd, ego_size, actors_sd, actor_size, valid)
     need = safe_distance(v_ego, actor_speed, limits, rule)
     return jnp.max(jnp.where(lead, jnp.maximum(need - gap, 0.0), 0.0))
+
+
+def follower_shortfall(
+    ego_sd: jax.Array,
+    v_ego: jax.Array,
+    ego_size: jax.Array,
+    actors_sd: jax.Array,
+    actor_speed: jax.Array,
+    valid: jax.Array,
+    actor_size: jax.Array,
+    limits: Limits,
+    rule: Rule = "rss",
+) -> jax.Array:
+    """() how far the ego is inside the safe distance of its worst follower
+    [m]: an actor in ``valid`` behind it in its path, at ``actor_speed``
+    behind the ego at ``v_ego``; 0 when every follower is outside its own.
+
+    Args: as ``shortfall``; ``valid`` (A,) selects the followers that count
+      (``metrics.distance_violations``: those a lane change moves in front of).
+    """
+    delta = actors_sd - ego_sd
+    rear = valid & (delta[:, 0] <= 0) & is_lead(delta[:, 1], ego_size[1], actor_size[:, 1])
+    gap = -delta[:, 0] - (ego_size[0] + actor_size[:, 0]) / 2
+    need = safe_distance(actor_speed, v_ego, limits, rule)
+    return jnp.max(jnp.where(rear, jnp.maximum(need - gap, 0.0), 0.0))

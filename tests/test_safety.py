@@ -217,6 +217,37 @@ def test_a_lane_change_into_a_leads_safe_distance_is_infeasible():
     assert not bool(m.keeps_distance) and not bool(m.feasible)
 
 
+def test_a_lane_change_in_front_of_a_close_follower_is_infeasible():
+    # the ego at 20 m/s in the left lane (d = 3.2); a car at 21 m/s in the middle
+    # lane 20 m behind (bumper gap 15.5 m). Its RSS distance behind the ego, by
+    # hand: 3 + 21 * 0.5 + 0.375 + 22.5^2 / 16 - 20^2 / 16 = 20.515625 m
+    actors, speed = constant_speed_actors([-20.0], [0.0], [21.0])
+    sc = stgjax.make_scenario([0.0, 3.2, 20.0, 0.0], actors, speed)
+    lim = sc.limits
+    need = float(safety.safe_distance(jnp.float32(21.0), jnp.float32(20.0), lim))
+    assert need == pytest.approx(20.515625, abs=1e-4)
+    behind = safety.follower_shortfall(
+        jnp.zeros(2), jnp.float32(20.0), sc.ego_size, jnp.array([[-20.0, 0.0]]),
+        jnp.array([21.0]), jnp.array([True]), sc.actor_size[:1], lim,
+    )  # fmt: skip
+    assert float(behind) == pytest.approx(20.515625 - 15.5, abs=1e-4)
+    cfg = stgjax.PlannerConfig()
+    s = 20.0 * T
+    keep = jnp.asarray(np.stack([s, np.full_like(s, 3.2)], 1), jnp.float32)
+    d = 1.6 + 1.6 * np.cos(np.pi * T / 5.0)  # the lead test's lateral move
+    move = jnp.asarray(np.stack([s, d], 1), jnp.float32)
+    assert not np.any(np.asarray(metrics.distance_violations(keep, sc, cfg)))
+    bad = np.flatnonzero(np.asarray(metrics.distance_violations(move, sc, cfg)))
+    # the car becomes a follower once |dd| < 2.4 m, from t = 1.67 s, 13.8 m behind
+    assert bad.size and 16 <= bad[0] + 1 <= 18
+    assert not bool(metrics.is_feasible(move, sc, cfg))
+    # the same car already behind the ego in its lane, closing in: its driver's to
+    # keep; the lane-keeping plan stays free of distance violations
+    own, speed = constant_speed_actors([-20.0], [3.2], [21.0])
+    tail = stgjax.make_scenario([0.0, 3.2, 20.0, 0.0], own, speed)
+    assert not np.any(np.asarray(metrics.distance_violations(keep, tail, cfg)))
+
+
 def test_held_acceleration_by_hand():
     sd = jnp.array([[0.0, 0.0], [0.0, 3.2]])
     speed, accel = jnp.array([10.0, 20.0]), jnp.array([-2.0, 1.0])
