@@ -25,7 +25,8 @@ from stgjax.config import ModelConfig, OptimiserConfig, PlannerConfig, Potential
 from stgjax.metrics import evaluate
 from stgjax.objective import rollout
 from stgjax.parallel import plan_batch
-from stgjax.planner import init, plan, replan
+from stgjax.planner import init, plan
+from stgjax.replanning import plan_warm, replan
 from stgjax.types import DTT, FSPS, Limits, Metrics, Plan, Scenario, Task
 
 __all__ = [
@@ -53,6 +54,7 @@ __all__ = [
     "objective",
     "parallel",
     "plan",
+    "plan_warm",
     "plan_batch",
     "planner",
     "potentials",

@@ -18,9 +18,9 @@ What a step decides, in order:
    the next replan (up to ``execute`` steps). The fail-safe (``fail_safe``)
    is derived anew from the scene and executed; no plan is made.
 2. **Replan due** (no plan yet, or ``execute`` steps of it executed): STG
-   replans warm from the previous weights (``replan`` with ``replan_iters``
-   steps) and plans from scratch (``plan``, all of ``cfg``'s iterations, a
-   fresh key) when the warm plan is infeasible; ``"MFP"`` and a user's
+   replans warm from the previous weights (``replan_iters`` steps) and plans
+   from scratch (all of ``cfg``'s iterations, a fresh key) when the warm plan
+   is infeasible, in one compiled program (``replanning.plan_warm``); ``"MFP"`` and a user's
    function ``Scenario -> (N+1, 2)`` plan from scratch. The plan goes
    through ``safeguard``: an infeasible plan is never executed.
 3. Otherwise the next step of the plan being executed.
@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stgjax import behavior, checks, metrics, planner, safety
+from stgjax import behavior, checks, metrics, replanning, safety
 from stgjax.config import PlannerConfig
 from stgjax.types import Scenario
 
@@ -237,6 +237,11 @@ class Controller:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"Controller.{name}={value!r} must be an int >= 1")
+        if self.replan_iters > self.cfg.optimiser.iters:
+            raise ValueError(
+                f"Controller.replan_iters={self.replan_iters} exceeds cfg.optimiser.iters="
+                f"{self.cfg.optimiser.iters}: a warm replan takes at most the plan's steps"
+            )
         if self.execute > self.cfg.horizon:
             raise ValueError(
                 f"Controller.execute={self.execute} exceeds the horizon {self.cfg.horizon}"
@@ -269,17 +274,14 @@ class Controller:
         if self.planner == "MFP":
             p = mfp.frenet_plan(scene, cfg)
             return state, p.positions, _feasible_jit(p.positions, scene, cfg) & p.found, False
-        p = None
-        if state.params is not None:
-            few = cfg.replace(iters=self.replan_iters)
-            p = planner.replan(scene, few, state.params, state.opt_state)
-        cold = p is None or not bool(p.feasible)
-        key = state.key
-        if cold:
-            key, sub = jax.random.split(key)
-            p = planner.plan(scene, cfg, sub)
-        state = state.replace(key=key, params=p.params, opt_state=p.opt_state)
-        return state.replace(attention=p.attention), p.positions, p.feasible, cold
+        key, sub = jax.random.split(state.key)
+        p = replanning.plan_warm(
+            scene, cfg, sub, state.params, state.opt_state, iters=self.replan_iters
+        )
+        cold = int(p.attempts) > 0  # planned from scratch: the fresh key is used up
+        state = state.replace(key=key if cold else state.key, params=p.params)
+        state = state.replace(opt_state=p.opt_state, attention=p.attention)
+        return state, p.positions, p.feasible, cold
 
     def step(self, state: State, scene: Scenario) -> tuple[State, Command]:
         """One step of ``dt`` from ``scene`` (the ego and the predicted actors now)."""

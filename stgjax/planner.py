@@ -10,7 +10,7 @@ over a batch and ``closed_loop.drive`` in receding horizon.
 
 "Online" means there is no training set: each scenario's weights start from the
 same initialisation (the key) and are fitted to that scenario's own rollout.
-Replanning warm-starts from the previous weights (``replan``).
+Replanning warm-starts from the previous weights (``replanning``).
 """
 
 from __future__ import annotations
@@ -92,8 +92,12 @@ def _optimise(
     scenario: Scenario,
     cfg: PlannerConfig,
     differentiable: bool = False,
+    budget: jax.Array | int | None = None,
 ) -> Plan:
     """Up to K Adam steps from ``params``; keeps the best iterate (``better``).
+
+    ``budget``: at most this many steps (a traced () int32 <= K; default K),
+    so that a warm replan's few steps and a plan's K share one program.
 
     Stops early once the best loss has improved by less than ``tol`` (relative)
     over the last ``patience`` steps, so under ``lax.map`` a converged
@@ -104,6 +108,7 @@ def _optimise(
     shifted, s0 = objective.shift(scenario)
     tx = optimiser(cfg, eps_root=1e-12 if differentiable else 0.0)
     o = cfg.optimiser
+    budget = o.iters if budget is None else budget
 
     def evaluate(p, it, probes=None):
         out, sown = objective.rollout_sown(p, shifted, cfg, probes)
@@ -122,7 +127,7 @@ def _optimise(
 
     def running(carry):
         it, _, _, _, _, anchor, since = carry
-        return (it < o.iters) & (since < o.patience)
+        return (it < budget) & (since < o.patience)
 
     def step(carry):
         it, p, s, best, history, anchor, since = carry
@@ -171,7 +176,27 @@ def _optimise(
     )
 
 
-def plan_scenario(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> Plan:
+@flax.struct.dataclass
+class Warm:
+    """A warm start of ``plan_scenario`` (a pytree: one compiled program
+    whether it is on or off).
+
+    Attributes:
+      params, opt_state: the previous plan's weights and Adam state.
+      on: () bool, start from them (False: plan from scratch; the weights
+        are then only shapes, e.g. ``warm_off``).
+      iters: () int32, the warm attempt's optimiser steps (<= K).
+    """
+
+    params: Any
+    opt_state: Any
+    on: jax.Array
+    iters: jax.Array
+
+
+def plan_scenario(
+    scenario: Scenario, cfg: PlannerConfig, key: jax.Array, warm: Warm | None = None
+) -> Plan:
     """The planner for one scenario, traceable (no host checks; ``plan`` and
     ``parallel.plan_batch`` jit, map and shard it).
 
@@ -182,38 +207,47 @@ def plan_scenario(scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> Pla
     (``_neutral``: the middle of every window, lane- and speed-keeping), the
     others from ``fold_in(key, r)``.
 
+    With ``warm`` on, a warm attempt (``warm.iters`` steps from its weights)
+    comes first, and the attempts from scratch follow only when its plan is
+    infeasible; ``Plan.attempts`` then counts those (0: the warm plan held).
+
     One loop holds the single copy of the optimisation (compile time); under
     ``lax.map`` a restart costs only the scenarios that need it.
     """
+    o = cfg.optimiser
 
     def attempt(r):
-        params, opt_state = _init(scenario, cfg, jax.random.fold_in(key, r), neutral=r == 1)
-        return _optimise(params, opt_state, scenario, cfg).replace(attempts=r + 1)
+        params, opt_state = _init(
+            scenario, cfg, jax.random.fold_in(key, jnp.maximum(r, 0)), neutral=r == 1
+        )
+        if warm is None:
+            return _optimise(params, opt_state, scenario, cfg).replace(attempts=r + 1)
+        hot = warm.on & (r < 0)
+        params, opt_state = _pick(hot, (warm.params, warm.opt_state), (params, opt_state))
+        budget = jnp.where(hot, warm.iters, o.iters)
+        return _optimise(params, opt_state, scenario, cfg, budget=budget).replace(attempts=r + 1)
 
     def needed(carry):
-        r, plan = carry
-        o = cfg.optimiser
-        return (r < o.starts) | ((~plan.feasible) & (r <= max(o.restarts, o.starts - 1)))
+        r, plan, held = carry
+        more = (r < o.starts) | ((~plan.feasible) & (r <= max(o.restarts, o.starts - 1)))
+        return (r < 0) | (more & ~held)
 
     def again(carry):
-        r, plan = carry
+        r, plan, held = carry
         new = attempt(r)
         kept = _pick(better(new.feasible, new.objective, plan.feasible, plan.objective), new, plan)
-        return r + 1, kept.replace(steps=plan.steps + new.steps, attempts=r + 1)
+        held |= (r < 0) & new.feasible  # the warm plan is feasible: no plan from scratch
+        return r + 1, kept.replace(steps=plan.steps + new.steps, attempts=r + 1), held
 
     shapes = jax.eval_shape(attempt, jnp.int32(0))
     empty = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
     inf = jnp.full((), jnp.inf, shapes.objective.dtype)  # float32, or float64 under x64
     empty = empty.replace(objective=inf, feasible=jnp.bool_(False))
-    _, plan = jax.lax.while_loop(needed, again, (jnp.int32(0), empty))
+    first = jnp.int32(0) if warm is None else jnp.where(warm.on, -1, 0).astype(jnp.int32)
+    _, plan, _ = jax.lax.while_loop(needed, again, (first, empty, jnp.bool_(False)))
     return plan
 
 
-def _optimise_numbers(params, opt_state, scenario, numbers, cfg, differentiable):
-    return _optimise(params, opt_state, scenario, cfg.with_numbers(numbers), differentiable)
-
-
-_optimise_jit = jax.jit(_optimise_numbers, static_argnames=("cfg", "differentiable"))
 _init_jit = jax.jit(_init, static_argnames="cfg")
 
 
@@ -317,82 +351,3 @@ def plan(
     one = jax.tree.map(lambda x: x[None], scenario.replace(meta=()))
     out = _single_device(split(cfg)[0])(one, checks.key_data(key), per_scenario(cfg, 1))
     return jax.tree.map(lambda x: x[0], out)
-
-
-def _shapes(tree: Any) -> Any:
-    return jax.tree.map(lambda x: tuple(jnp.shape(x)), tree)
-
-
-_WARM_START_SHAPES: dict = {}
-
-
-def _warm_start_shapes(static: PlannerConfig, layout: tuple, scene: Scenario) -> Any:
-    """The (params, opt_state) shapes ``init`` makes, once per config and padding."""
-    if (static, layout) not in _WARM_START_SHAPES:
-        _WARM_START_SHAPES[static, layout] = jax.eval_shape(
-            lambda sc, k: _init(sc, static, k), scene, jax.random.key(0)
-        )
-    return _WARM_START_SHAPES[static, layout]
-
-
-def check_warm_start(scenario: Scenario, cfg: PlannerConfig, params: Any, opt_state: Any) -> None:
-    """Names a warm start that does not fit ``cfg``: weights of another
-    ``ModelConfig``, weights and optimiser state swapped, or None.
-
-    The weights do not depend on the padding (the network's weights are per
-    node and edge type, not per actor slot), so weights fitted on a scenario
-    padded to another ``max_actors`` are a valid start.
-    """
-    scene = scenario.replace(meta=())
-    layout = tuple(jnp.shape(x) for x in jax.tree.leaves(scene))
-    want_params, want_state = _warm_start_shapes(cfg.static(), layout, scene)
-    for name, got, want in (("params", params, want_params), ("opt_state", opt_state, want_state)):
-        if got is None:
-            raise ValueError(
-                f"replan: {name} is None; pass the previous plan's .params and .opt_state "
-                "(or stgjax.init(scenario, cfg) for a first plan)"
-            )
-        if jax.tree.structure(got) != jax.tree.structure(want):
-            swapped = jax.tree.structure(got) == jax.tree.structure(
-                want_state if name == "params" else want_params
-            )
-            hint = (
-                "params and opt_state are swapped: replan(scenario, cfg, plan.params, "
-                "plan.opt_state)"
-                if swapped
-                else f"it was not made for this config's {type(cfg.model).__name__}"
-            )
-            raise ValueError(f"replan: {name} does not have the planner's structure: {hint}")
-        if _shapes(got) != _shapes(want):
-            raise ValueError(
-                f"replan: {name} has other shapes than cfg.model={cfg.model} makes: the weights "
-                "come from another ModelConfig; replan with the config they were planned with"
-            )
-
-
-def replan(
-    scenario: Scenario,
-    cfg: PlannerConfig,
-    params: Any,
-    opt_state: Any,
-    *,
-    differentiable: bool = False,
-) -> Plan:
-    """Warm-started plan: continues from previous weights and optimiser state.
-
-    For receding-horizon replanning; use a config with few optimiser steps
-    (``cfg.replace(iters=5)``) for an online budget.
-
-    ``differentiable=True`` takes exactly K steps (no early stop), so that
-    ``jax.grad`` of a plan metric with respect to the config's numbers (say
-    ``potential.b1``, passed as a tracer), the scenario or the weights goes
-    through it. ``plan`` is not reverse-differentiable: its restarts and
-    early stop are ``while_loop``s.
-    """
-    checks.check_inputs(scenario, cfg, batched=False)
-    check_warm_start(scenario, cfg, params, opt_state)
-    static, traced = split(cfg)
-    numbers = cfg.numbers() if traced else {}
-    return _optimise_jit(
-        params, opt_state, scenario.replace(meta=()), numbers, static, differentiable
-    )

@@ -82,7 +82,9 @@ def long_plans():
 
 def test_the_loss_after_k_steps_is_below_the_first(long_plans):
     history = np.asarray(long_plans.loss_history)
-    assert np.all(np.isfinite(history)) and np.all(np.asarray(long_plans.steps) == 30)
+    assert np.all(np.isfinite(history))
+    # every attempt takes all 30 steps (a restart only where none was feasible)
+    np.testing.assert_array_equal(long_plans.steps, 30 * np.asarray(long_plans.attempts))
     # the loss falls below the initial weights' in most scenarios (the loss, not
     # the returned plan: the plan is the best *feasible* iterate, which under the
     # safe-distance rule may cost more than an infeasible first iterate)

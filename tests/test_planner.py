@@ -207,6 +207,37 @@ def test_warm_replan_continues_from_the_weights():
     assert float(again.objective) <= float(first.objective) * (1 + 1e-5)
 
 
+def test_plan_warm_is_replan_then_plan_in_one_compiled_program():
+    from stgjax import replanning
+
+    key = jax.random.key(1)
+    sc = traffic_scenario(1)
+    # no warm start: plan's attempts from the key (the same program body: equal
+    # plans, to float32 rounding of the two compilations)
+    cold = stgjax.plan_warm(sc, SMALL, key)
+    ref = stgjax.plan(sc, SMALL, key)
+    assert bool(ref.feasible) and int(cold.attempts) == int(ref.attempts) >= 1
+    np.testing.assert_allclose(cold.positions, ref.positions, atol=1e-5)
+    # a feasible warm start: 3 steps of replan, and no attempt from scratch
+    warm = stgjax.plan_warm(sc, SMALL, key, ref.params, ref.opt_state, iters=3)
+    few = stgjax.replan(sc, SMALL.replace(iters=3), ref.params, ref.opt_state)
+    assert bool(few.feasible) and int(warm.attempts) == 0 and int(warm.steps) == 3
+    np.testing.assert_allclose(warm.positions, few.positions, atol=1e-5)
+    # an infeasible warm start (the weights of a plan that found nothing feasible) is followed by plan's attempts from scratch: at least one, and
+    # their steps counted after the warm attempt's 3
+    hard, key2 = traffic_scenario(2), jax.random.key(2)
+    stuck = stgjax.plan(hard, SMALL, key2)
+    assert not bool(stuck.feasible)
+    again = stgjax.plan_warm(hard, SMALL, key2, stuck.params, stuck.opt_state, iters=3)
+    assert int(again.attempts) >= 1 and int(again.steps) > 3
+    # warm or cold, one compiled function for this config and padding
+    assert replanning._warm_program(SMALL)._cache_size() == 1
+    with pytest.raises(ValueError, match="iters=0 must be an int in 1..15"):
+        stgjax.plan_warm(sc, SMALL, key, ref.params, ref.opt_state, iters=0)
+    with pytest.raises(ValueError, match="replan_iters=16 exceeds cfg.optimiser.iters=15"):
+        stgjax.control.Controller("STG", SMALL, replan_iters=16)
+
+
 def test_drive_replans_along_a_longer_recording():
     # 12 s of a slow lead in the lane and a car in the left lane, driven in closed loop
     t = np.arange(121) * 0.1
