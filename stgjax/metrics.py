@@ -114,14 +114,17 @@ def distance_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerCo
     lead's safe distance, by closing in or by a lateral move into another
     lane's gap, and one that starts inside (a lead cut in or braked) must
     brake at least as fast as the shortfall would grow. The same holds for
-    ``safety.follower_shortfall`` over the actors that were not in the ego's
-    path at k = 0: a lane change may not cut in front of the target lane's
-    follower inside its safe distance.
+    ``safety.follower_shortfall`` over the actors that would not be in the
+    path of an ego that kept its start lateral position: a lane change may not
+    cut in front of the target lane's follower inside its safe distance (an
+    actor that changes into the ego's lane behind it is not the ego's to keep
+    away).
     """
     vel, _, _ = kinematics(positions, scenario, cfg.dt)
-    a0 = scenario.actors[0]
-    in_path = safety.is_lead(
-        a0[:, 1] - positions[0, 1], scenario.ego_size[1], scenario.actor_size[:, 1]
+    # (N+1, A) the actors in the path of an ego that kept its start lateral
+    # position: the others come behind it only by the ego's own lateral move
+    kept = safety.is_lead(
+        scenario.actors[..., 1] - positions[0, 1], scenario.ego_size[1], scenario.actor_size[:, 1]
     )
 
     def one(fn, pos, v, act, spd, val):
@@ -144,7 +147,7 @@ def distance_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerCo
         return short[1:] > short[:-1] + cfg.tolerance.gap
 
     return grows(safety.shortfall, scenario.actor_valid) | grows(
-        safety.follower_shortfall, scenario.actor_valid & ~in_path
+        safety.follower_shortfall, scenario.actor_valid & ~kept
     )
 
 

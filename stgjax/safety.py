@@ -16,10 +16,11 @@ Gaps are bumper to bumper: ``|ds| - (l_ego + l_actor) / 2``.
 
 **Followers.** A lane change also enters the gap in front of the target
 lane's follower: a plan may not move the ego into the safe distance of an
-actor behind it that was not in its path when the plan was made
-(``follower_shortfall``, the follower at its speed behind the ego at its
-own). A follower already behind the ego in its lane is its driver's to keep
-(braking would only bring it closer, accelerating is not always allowed).
+actor behind it that an ego keeping its start lateral position would not
+have behind it (``follower_shortfall``, the follower at its speed behind the
+ego at its own). A follower behind the ego in its lane, or one that changes into
+it, is its driver's to keep (braking would only bring it closer,
+accelerating is not always allowed).
 
 **Safe distance** (``rule="rss"``, the default): the RSS safe longitudinal
 distance (Shalev-Shwartz, Shammah and Shashua 2017, "On a Formal Model of

@@ -223,8 +223,9 @@ def test_plan_warm_is_replan_then_plan_in_one_compiled_program():
     few = stgjax.replan(sc, SMALL.replace(iters=3), ref.params, ref.opt_state)
     assert bool(few.feasible) and int(warm.attempts) == 0 and int(warm.steps) == 3
     np.testing.assert_allclose(warm.positions, few.positions, atol=1e-5)
-    # an infeasible warm start (the weights of a plan that found nothing feasible) is followed by plan's attempts from scratch: at least one, and
-    # their steps counted after the warm attempt's 3
+    # an infeasible warm start (the weights of a plan that found nothing feasible)
+    # is followed by plan's attempts from scratch: at least one, and their steps
+    # counted after the warm attempt's 3
     hard, key2 = traffic_scenario(2), jax.random.key(2)
     stuck = stgjax.plan(hard, SMALL, key2)
     assert not bool(stuck.feasible)

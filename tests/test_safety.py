@@ -246,6 +246,11 @@ def test_a_lane_change_in_front_of_a_close_follower_is_infeasible():
     own, speed = constant_speed_actors([-20.0], [3.2], [21.0])
     tail = stgjax.make_scenario([0.0, 3.2, 20.0, 0.0], own, speed)
     assert not np.any(np.asarray(metrics.distance_violations(keep, tail, cfg)))
+    # nor a car that changes from the middle lane into the ego's behind it
+    merging = actors.copy()
+    merging[..., 1] = np.clip(0.0 + 3.2 * T / 2.0, 0.0, 3.2)[:, None]  # over 2 s
+    joins = stgjax.make_scenario([0.0, 3.2, 20.0, 0.0], merging, speed)
+    assert not np.any(np.asarray(metrics.distance_violations(keep, joins, cfg)))
 
 
 def test_held_acceleration_by_hand():
