@@ -225,8 +225,9 @@ class PlannerConfig:
       safety_margin: [m] the planner's Routine 1 sees every gap (to the lead
         and to the follower) this much shorter, so its plans keep the margin
         beyond the safe distance; the feasibility test and the scores keep
-        the plain distance. Default 1 m, tuned in closed loop on SUMO seed 5
-        (README); 0: the rule as it is, the same program as before the margin.
+        the plain distance. 0 (default): the rule as it is; the closed-loop
+        benchmarks plan with 1 m (``--safety-margin``, tuned on SUMO seed 5:
+        README), where the prediction is not the actors' future.
       model, potential, optimiser, tolerance: nested settings.
     """
 
@@ -237,7 +238,7 @@ class PlannerConfig:
     comfort: float = 2e-3
     path_weight: float = 0.5
     safety: Literal["rss", "paper"] = "rss"
-    safety_margin: float = 1.0
+    safety_margin: float = 0.0
     model: ModelConfig = ModelConfig()
     potential: PotentialConfig = PotentialConfig()
     optimiser: OptimiserConfig = OptimiserConfig()

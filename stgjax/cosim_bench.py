@@ -50,6 +50,11 @@ def stress_event(kind: str | None):
     return (cosim.Event(time=STRESS_AT, kind=kind, decel=8.0, speed=0.0, gap=(5.0, 8.0)),)
 
 
+# m, the planners' margin beyond the safe distance in closed loop (tuned on SUMO
+# seed 5, 8 scenarios per density, margins 0 / 1 / 2 m: README)
+CLOSED_LOOP_MARGIN = 1.0
+
+
 @dataclasses.dataclass(frozen=True)
 class Job:
     density: str
@@ -62,6 +67,7 @@ class Job:
     replan_iters: int
     cache: str | None
     stress: str | None = None  # a ``STRESS`` event, or None
+    safety_margin: float = 0.0  # PlannerConfig.safety_margin [m] of every planner
 
     @property
     def name(self) -> str:
@@ -93,7 +99,8 @@ def _one(job: Job, out: str, keep_trajectory: bool) -> dict:
         )
         scenario = stgjax.index(batch, job.index)
         cc = cosim.CosimConfig(job.duration, job.execute, job.replan_iters)
-        r = cosim.run(scenario, job.planner, cc=cc, events=stress_event(job.stress))
+        cfg = stgjax.PlannerConfig(safety_margin=job.safety_margin)
+        r = cosim.run(scenario, job.planner, cfg, cc, events=stress_event(job.stress))
         result = dict(dataclasses.asdict(job), **runs.score(r, scenario), ended=r.ended)
         result["events"] = list(r.events)
         result["replan_ms_median"] = float(np.median(r.replan_ms)) if r.replan_ms.size else None
@@ -146,7 +153,7 @@ def _jobs(args: argparse.Namespace, densities: list[str]) -> list[Job]:
     kinds = STRESS if args.stress else (None,)
     return [
         Job(d, i, p, args.seed, args.pool, args.duration, args.execute, args.replan_iters,
-            args.cache, kind)
+            args.cache, kind, args.safety_margin)
         for d in densities for i in picked[d] for kind in kinds for p in PLANNERS
     ]  # fmt: skip
 
@@ -235,7 +242,8 @@ def benchmark(args: argparse.Namespace) -> dict:
         f"# Closed loop in SUMO\n\n{len(densities)} densities x {args.n} scenarios (seed "
         f"{args.seed}; the first with road ahead for the whole run, out of {args.pool}) x "
         f"{args.duration:g} s, replanning every {args.execute} steps "
-        f"({args.replan_iters} warm STG steps); {args.workers} worker processes; wall "
+        f"({args.replan_iters} warm STG steps), the planners' safety margin "
+        f"{args.safety_margin:g} m; {args.workers} worker processes; wall "
         f"{wall:.0f} s. Medians per run; collisions are counted over the runs. Actors "
         "are predicted with their acceleration over the last 0.5 s held for 2 s; \"inside a lead's "
         "safe distance\" is stgjax.safety's RSS distance."
@@ -263,12 +271,19 @@ def benchmark(args: argparse.Namespace) -> dict:
 
 def add_loop_arguments(ap: argparse.ArgumentParser, duration: float, out: str) -> None:
     """The closed-loop benchmarks' shared flags: duration, execute, replan
-    iterations, workers, out."""
+    iterations, workers, out, safety margin."""
     ap.add_argument("--duration", type=float, default=duration, help="simulated seconds per run")
     ap.add_argument("--execute", type=int, default=5, help="plan steps executed per replan")
     ap.add_argument("--replan-iters", type=int, default=5, help="warm STG optimiser steps")
     ap.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 2), help="processes")
     ap.add_argument("--out", default=out, help="report folder")
+    ap.add_argument(
+        "--safety-margin",
+        type=float,
+        default=CLOSED_LOOP_MARGIN,
+        help="PlannerConfig.safety_margin of every planner [m]: the planner keeps it beyond "
+        "the safe distance (tuned on SUMO seed 5; 0: the plain rule)",
+    )
 
 
 def check_loop_arguments(ap: argparse.ArgumentParser, args, counts: tuple[str, ...]) -> None:
@@ -280,6 +295,8 @@ def check_loop_arguments(ap: argparse.ArgumentParser, args, counts: tuple[str, .
         ap.error("--duration must be a positive, finite number of seconds")
     if args.execute > 50:
         ap.error("--execute must be at most the horizon (50 steps)")
+    if not (np.isfinite(args.safety_margin) and args.safety_margin >= 0):
+        ap.error("--safety-margin must be a finite number of metres >= 0")
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:

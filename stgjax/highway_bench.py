@@ -38,6 +38,7 @@ class Job:
     duration: float
     execute: int
     replan_iters: int
+    safety_margin: float = 0.0  # PlannerConfig.safety_margin [m] of STG and MFP
 
     @property
     def name(self) -> str:
@@ -46,13 +47,15 @@ class Job:
 
 def _one(job: Job, out: str, keep_trajectory: bool = False) -> dict:
     """Runs one job in a worker; its JSON lands in OUT/runs."""
+    import stgjax
     from stgjax import highway, runs
 
     del keep_trajectory  # no animations here
     t0 = time.perf_counter()
     try:
+        cfg = stgjax.PlannerConfig(safety_margin=job.safety_margin)
         r, scene = highway.run(
-            job.density, job.seed, job.planner, duration=job.duration,
+            job.density, job.seed, job.planner, cfg, duration=job.duration,
             execute=job.execute, replan_iters=job.replan_iters,
         )  # fmt: skip
         result = dict(dataclasses.asdict(job), **runs.score(r, scene), ended=r.ended)
@@ -74,7 +77,7 @@ def benchmark(args: argparse.Namespace) -> dict:
     t_start = time.perf_counter()
     densities = [d.strip() for d in args.densities.split(",") if d.strip()]
     jobs = [
-        Job(d, s, p, args.duration, args.execute, args.replan_iters)
+        Job(d, s, p, args.duration, args.execute, args.replan_iters, args.safety_margin)
         for d in densities for s in range(args.seeds) for p in highway.PLANNERS
     ]  # fmt: skip
     results = run_jobs(jobs, finished(jobs, out), _one, {}, args.workers, out, t_start)
@@ -83,7 +86,8 @@ def benchmark(args: argparse.Namespace) -> dict:
     header = (
         f"# Closed loop in highway-env\n\n{len(densities)} densities x {args.seeds} seeds of "
         f"highway-v0 (3 lanes, 10 Hz) x {args.duration:g} s, replanning every {args.execute} "
-        f"steps ({args.replan_iters} warm STG steps); IDM is highway-env's own IDM/MOBIL ego; "
+        f"steps ({args.replan_iters} warm STG steps), the planners' safety margin "
+        f"{args.safety_margin:g} m; IDM is highway-env's own IDM/MOBIL ego; "
         f"{args.workers} worker processes; wall {wall:.0f} s. Medians per run; collisions are "
         "counted over the runs (simulator: highway-env's crash). Actors are predicted with "
         "their acceleration over the last 0.5 s held for 2 s."

@@ -277,7 +277,13 @@ def test_a_cache_that_cannot_hold_files_is_named_before_any_work(tmp_path, capsy
 def test_closed_loop_bench_arguments_are_named(tmp_path, capsys):
     from stgjax import cosim_bench
 
-    for extra, match in ((["--duration", "inf"], "--duration"), (["--densities", ","], "at least")):
+    base = ["--out", str(tmp_path), "--cache", str(tmp_path)]
+    assert cosim_bench.parse(base).safety_margin == cosim_bench.CLOSED_LOOP_MARGIN == 1.0
+    for extra, match in (
+        (["--duration", "inf"], "--duration"),
+        (["--densities", ","], "at least"),
+        (["--safety-margin", "-1"], "--safety-margin must be a finite number"),
+    ):
         with pytest.raises(SystemExit) as exit_:
             cosim_bench.parse(["--out", str(tmp_path), "--cache", str(tmp_path), *extra])
         assert exit_.value.code == 2 and match in capsys.readouterr().err
