@@ -347,7 +347,8 @@ class Plan:
       steps: () int32, optimiser steps taken, over all attempts.
       params: the network weights that produced the plan (for warm starts).
       opt_state: the optimiser state after the last step (for warm starts).
-      attempts: () int32, initialisations tried (``starts`` + restarts used).
+      attempts: () int32, initialisations tried (``starts`` + restarts used;
+        ``plan_warm``: those from scratch, 0 when its warm plan was feasible).
     """
 
     positions: jax.Array
