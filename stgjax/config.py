@@ -222,6 +222,9 @@ class PlannerConfig:
       safety: the safe distance to a lead (``stgjax.safety``): ``"rss"``
         (default: the RSS distance with a response time and braking margins)
         or ``"paper"`` (Routine 1's constant s_safe).
+      heading_max: [rad] a bound on the heading in the Frenet frame, |d_dot|
+        <= s_dot tan(heading_max) on every step (a lane change needs forward
+        speed; None, the default: no bound, the program as before).
       safety_margin: [m] the planner's Routine 1 sees every gap (to the lead
         and to the follower) this much shorter, so its plans keep the margin
         beyond the safe distance; the feasibility test and the scores keep
@@ -235,6 +238,7 @@ class PlannerConfig:
     dt: float = 0.1
     virtual_nodes: Literal["kinematic", "paper"] = "kinematic"
     jerk_max: float | None = None
+    heading_max: float | None = None
     comfort: float = 2e-3
     path_weight: float = 0.5
     safety: Literal["rss", "paper"] = "rss"
@@ -262,6 +266,10 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.dt={self.dt} must be a positive time step in s")
         _positive(self, "comfort", minimum=0.0)
         _positive(self, "path_weight", minimum=0.0)
+        if self.heading_max is not None and not (0 < self.heading_max < np.pi / 2):
+            raise ValueError(
+                f"PlannerConfig.heading_max={self.heading_max} must be in (0, pi/2) rad or None"
+            )
         if self.jerk_max is not None and not (np.isfinite(self.jerk_max) and self.jerk_max > 0):
             raise ValueError(f"PlannerConfig.jerk_max={self.jerk_max} must be > 0 m/s^3 or None")
         if not (np.isfinite(self.safety_margin) and self.safety_margin >= 0):

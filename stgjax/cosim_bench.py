@@ -68,6 +68,7 @@ class Job:
     cache: str | None
     stress: str | None = None  # a ``STRESS`` event, or None
     safety_margin: float = 0.0  # PlannerConfig.safety_margin [m] of every planner
+    heading_max: float | None = None  # PlannerConfig.heading_max [rad] of every planner
 
     @property
     def name(self) -> str:
@@ -99,7 +100,7 @@ def _one(job: Job, out: str, keep_trajectory: bool) -> dict:
         )
         scenario = stgjax.index(batch, job.index)
         cc = cosim.CosimConfig(job.duration, job.execute, job.replan_iters)
-        cfg = stgjax.PlannerConfig(safety_margin=job.safety_margin)
+        cfg = stgjax.PlannerConfig(safety_margin=job.safety_margin, heading_max=job.heading_max)
         r = cosim.run(scenario, job.planner, cfg, cc, events=stress_event(job.stress))
         result = dict(dataclasses.asdict(job), **runs.score(r, scenario), ended=r.ended)
         result["events"] = list(r.events)
@@ -153,7 +154,7 @@ def _jobs(args: argparse.Namespace, densities: list[str]) -> list[Job]:
     kinds = STRESS if args.stress else (None,)
     return [
         Job(d, i, p, args.seed, args.pool, args.duration, args.execute, args.replan_iters,
-            args.cache, kind, args.safety_margin)
+            args.cache, kind, args.safety_margin, args.heading_max)
         for d in densities for i in picked[d] for kind in kinds for p in PLANNERS
     ]  # fmt: skip
 
@@ -283,6 +284,12 @@ def add_loop_arguments(ap: argparse.ArgumentParser, duration: float, out: str) -
         default=CLOSED_LOOP_MARGIN,
         help="PlannerConfig.safety_margin of every planner [m]: the planner keeps it beyond "
         "the safe distance (tuned on SUMO seed 5; 0: the plain rule)",
+    )
+    ap.add_argument(
+        "--heading-max",
+        type=float,
+        default=None,
+        help="PlannerConfig.heading_max of every planner [rad]: |d_dot| <= s_dot tan(it)",
     )
 
 

@@ -79,15 +79,28 @@ def _stopping_speed(gap: jax.Array, a: jax.Array, dt: float) -> jax.Array:
     return jnp.where(gap >= 0, v, gap / dt)
 
 
+def heading_bound(s_dot: jax.Array, heading_max: float) -> jax.Array:
+    """() the fastest lateral speed [m/s] at forward speed ``s_dot`` [m/s]:
+    max(s_dot, 0) tan(heading_max)."""
+    return jnp.maximum(s_dot, 0.0) * jnp.tan(heading_max)
+
+
 def lateral_window(
-    d: jax.Array, d_dot: jax.Array, c: Constraints, scenario: Scenario, dt: float
+    d: jax.Array,
+    d_dot: jax.Array,
+    c: Constraints,
+    scenario: Scenario,
+    dt: float,
+    cap: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Reachable lateral-speed window of the next step, ``"kinematic"`` mode.
 
     [d_dot - d_ddot_max dt, d_dot + d_ddot_max dt], intersected with the
     speeds from which the ego can still stop (at the comfort a_max_lat) before
     d_lower / d_upper, which keeps the road bounds for the whole horizon once
-    they hold at k = 0. When empty, the acceleration bound is kept.
+    they hold at k = 0, and with ``cap`` (``heading_bound``) with |d_dot| <=
+    cap. When empty, the acceleration bound is kept (the ego moves towards
+    the window at the full rate).
 
     Returns:
       (lo, hi) [m/s].
@@ -97,6 +110,8 @@ def lateral_window(
     r_hi = d_dot + c.d_ddot_max * dt
     v_up = _stopping_speed(scenario.d_upper - d, a_lat, dt)
     v_down = -_stopping_speed(d - scenario.d_lower, a_lat, dt)
+    if cap is not None:
+        v_up, v_down = jnp.minimum(v_up, cap), jnp.maximum(v_down, -cap)
     lo, hi = jnp.maximum(r_lo, v_down), jnp.minimum(r_hi, v_up)
     toward = jnp.clip(jnp.where(d_dot > v_up, v_up, v_down), r_lo, r_hi)
     empty = lo > hi
@@ -148,7 +163,8 @@ def virtual_nodes(
         s_max, s_min = s + v_hi * dt, s + v_lo * dt  # eq. (8)
     else:
         v_lo, v_hi = longitudinal_window(s_dot, c, scenario.task, dt)
-        vd_lo, vd_hi = lateral_window(d, d_dot, c, scenario, dt)
+        cap = None if cfg.heading_max is None else heading_bound(s_dot, cfg.heading_max)
+        vd_lo, vd_hi = lateral_window(d, d_dot, c, scenario, dt, cap)
         if cfg.jerk_max is not None:
             lim = scenario.limits
             danger = (c.s_ddot_dec_max > lim.a_max_long) | (c.s_ddot_acc_max > lim.a_max_long)

@@ -80,6 +80,10 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
             a_next[0] < -c.s_ddot_dec_max - tol.accel
         )
         lat_bad = jnp.abs(a_next[1]) > c.d_ddot_max + tol.accel
+        if cfg.heading_max is not None:  # above the heading bound, unless slowing at full rate
+            cap = graph.heading_bound(v[0], cfg.heading_max)
+            slowest = jnp.maximum(jnp.abs(v[1]) - c.d_ddot_max * cfg.dt, cap)
+            lat_bad |= jnp.abs(v_next[1]) > slowest + tol.speed
         return speed_bad | long_bad | lat_bad
 
     def step(pos, v, act, spd, val, v_next, a_next, pos_next):
