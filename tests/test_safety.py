@@ -314,3 +314,30 @@ def test_critical_once_stopping_needs_more_than_the_planners_braking():
     # 5 m farther back stopping needs 16^2 / (2 * 23.64) = 5.42 m/s^2: the planner's
     far = sc.replace(actors=sc.actors.at[..., 0].add(5.0))
     assert not bool(control.critical(far))
+
+
+def test_the_heading_bound_by_hand():
+    from stgjax import graph
+
+    # tan(atan(0.1)) = 0.1: 1 m/s of lateral speed at 10 m/s, none standing
+    assert float(graph.heading_bound(jnp.float32(10.0), float(np.arctan(0.1)))) == pytest.approx(
+        1.0
+    )
+    assert float(graph.heading_bound(jnp.float32(-1.0), 0.15)) == 0.0
+    # creeping at 0.5 m/s while moving 1.6 m sideways (a cosine over 5 s: up to
+    # 0.8 pi / 5 = 0.50 m/s lateral, 0.32 m/s^2): allowed without a heading bound,
+    # not with 0.15 rad (0.5 tan 0.15 = 0.076 m/s)
+    sc = stgjax.make_scenario([0.0, 0.0, 0.5, 0.0])
+    s = 0.5 * T
+    d = 0.8 - 0.8 * np.cos(np.pi * T / 5.0)
+    slide = jnp.asarray(np.stack([s, d], 1), jnp.float32)
+    free, bound = stgjax.PlannerConfig(), stgjax.PlannerConfig(heading_max=0.15)
+    assert not np.any(np.asarray(metrics.kinematic_violations(slide, sc, free)))
+    bad = np.flatnonzero(np.asarray(metrics.kinematic_violations(slide, sc, bound)))
+    # the lateral speed passes 0.076 m/s (+ the 0.05 m/s tolerance) at t = 0.5 s
+    assert bad.size and 3 <= bad[0] <= 7
+    # the planner under the bound keeps every step's lateral speed within it
+    plan = stgjax.plan(sc, SMALL.replace(heading_max=0.15))
+    vel = np.diff(np.asarray(plan.positions), axis=0) / 0.1
+    cap = np.maximum(np.concatenate([[0.5], vel[:-1, 0]]), 0) * np.tan(0.15)
+    assert np.all(np.abs(vel[:, 1]) <= cap + 1e-4)
