@@ -53,6 +53,9 @@ def stress_event(kind: str | None):
 # m, the planners' margin beyond the safe distance in closed loop (tuned on SUMO
 # seed 5, 8 scenarios per density, margins 0 / 1 / 2 m: README)
 CLOSED_LOOP_MARGIN = 1.0
+# rad, the planners' heading bound in closed loop (PlannerConfig.heading_max): no
+# lane change at walking pace, the stress collisions' cause (README)
+CLOSED_LOOP_HEADING = 0.15
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +103,9 @@ def _one(job: Job, out: str, keep_trajectory: bool) -> dict:
         )
         scenario = stgjax.index(batch, job.index)
         cc = cosim.CosimConfig(job.duration, job.execute, job.replan_iters)
-        cfg = stgjax.PlannerConfig(safety_margin=job.safety_margin, heading_max=job.heading_max)
+        cfg = stgjax.PlannerConfig(
+            safety_margin=job.safety_margin, heading_max=job.heading_max or None
+        )
         r = cosim.run(scenario, job.planner, cfg, cc, events=stress_event(job.stress))
         result = dict(dataclasses.asdict(job), **runs.score(r, scenario), ended=r.ended)
         result["events"] = list(r.events)
@@ -244,7 +249,8 @@ def benchmark(args: argparse.Namespace) -> dict:
         f"{args.seed}; the first with road ahead for the whole run, out of {args.pool}) x "
         f"{args.duration:g} s, replanning every {args.execute} steps "
         f"({args.replan_iters} warm STG steps), the planners' safety margin "
-        f"{args.safety_margin:g} m; {args.workers} worker processes; wall "
+        f"{args.safety_margin:g} m and heading bound {args.heading_max:g} rad; "
+        f"{args.workers} worker processes; wall "
         f"{wall:.0f} s. Medians per run; collisions are counted over the runs. Actors "
         "are predicted with their acceleration over the last 0.5 s held for 2 s; \"inside a lead's "
         "safe distance\" is stgjax.safety's RSS distance."
@@ -272,7 +278,7 @@ def benchmark(args: argparse.Namespace) -> dict:
 
 def add_loop_arguments(ap: argparse.ArgumentParser, duration: float, out: str) -> None:
     """The closed-loop benchmarks' shared flags: duration, execute, replan
-    iterations, workers, out, safety margin."""
+    iterations, workers, out, safety margin, heading bound."""
     ap.add_argument("--duration", type=float, default=duration, help="simulated seconds per run")
     ap.add_argument("--execute", type=int, default=5, help="plan steps executed per replan")
     ap.add_argument("--replan-iters", type=int, default=5, help="warm STG optimiser steps")
@@ -288,8 +294,9 @@ def add_loop_arguments(ap: argparse.ArgumentParser, duration: float, out: str) -
     ap.add_argument(
         "--heading-max",
         type=float,
-        default=None,
-        help="PlannerConfig.heading_max of every planner [rad]: |d_dot| <= s_dot tan(it)",
+        default=CLOSED_LOOP_HEADING,
+        help="PlannerConfig.heading_max of every planner [rad]: |d_dot| <= s_dot tan(it) "
+        "(0: no bound)",
     )
 
 
@@ -304,6 +311,8 @@ def check_loop_arguments(ap: argparse.ArgumentParser, args, counts: tuple[str, .
         ap.error("--execute must be at most the horizon (50 steps)")
     if not (np.isfinite(args.safety_margin) and args.safety_margin >= 0):
         ap.error("--safety-margin must be a finite number of metres >= 0")
+    if not 0 <= args.heading_max < np.pi / 2:
+        ap.error("--heading-max must be in [0, pi/2) rad (0: no bound)")
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:

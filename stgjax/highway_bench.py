@@ -39,6 +39,7 @@ class Job:
     execute: int
     replan_iters: int
     safety_margin: float = 0.0  # PlannerConfig.safety_margin [m] of STG and MFP
+    heading_max: float = 0.0  # PlannerConfig.heading_max [rad] of STG and MFP (0: none)
 
     @property
     def name(self) -> str:
@@ -53,7 +54,9 @@ def _one(job: Job, out: str, keep_trajectory: bool = False) -> dict:
     del keep_trajectory  # no animations here
     t0 = time.perf_counter()
     try:
-        cfg = stgjax.PlannerConfig(safety_margin=job.safety_margin)
+        cfg = stgjax.PlannerConfig(
+            safety_margin=job.safety_margin, heading_max=job.heading_max or None
+        )
         r, scene = highway.run(
             job.density, job.seed, job.planner, cfg, duration=job.duration,
             execute=job.execute, replan_iters=job.replan_iters,
@@ -77,7 +80,10 @@ def benchmark(args: argparse.Namespace) -> dict:
     t_start = time.perf_counter()
     densities = [d.strip() for d in args.densities.split(",") if d.strip()]
     jobs = [
-        Job(d, s, p, args.duration, args.execute, args.replan_iters, args.safety_margin)
+        Job(
+            d, s, p, args.duration, args.execute, args.replan_iters, args.safety_margin,
+            args.heading_max,
+        )
         for d in densities for s in range(args.seeds) for p in highway.PLANNERS
     ]  # fmt: skip
     results = run_jobs(jobs, finished(jobs, out), _one, {}, args.workers, out, t_start)
@@ -87,7 +93,8 @@ def benchmark(args: argparse.Namespace) -> dict:
         f"# Closed loop in highway-env\n\n{len(densities)} densities x {args.seeds} seeds of "
         f"highway-v0 (3 lanes, 10 Hz) x {args.duration:g} s, replanning every {args.execute} "
         f"steps ({args.replan_iters} warm STG steps), the planners' safety margin "
-        f"{args.safety_margin:g} m; IDM is highway-env's own IDM/MOBIL ego; "
+        f"{args.safety_margin:g} m and heading bound {args.heading_max:g} rad; IDM is "
+        "highway-env's own IDM/MOBIL ego; "
         f"{args.workers} worker processes; wall {wall:.0f} s. Medians per run; collisions are "
         "counted over the runs (simulator: highway-env's crash). Actors are predicted with "
         "their acceleration over the last 0.5 s held for 2 s."

@@ -278,11 +278,14 @@ def test_closed_loop_bench_arguments_are_named(tmp_path, capsys):
     from stgjax import cosim_bench
 
     base = ["--out", str(tmp_path), "--cache", str(tmp_path)]
-    assert cosim_bench.parse(base).safety_margin == cosim_bench.CLOSED_LOOP_MARGIN == 1.0
+    args = cosim_bench.parse(base)
+    assert args.safety_margin == cosim_bench.CLOSED_LOOP_MARGIN == 1.0
+    assert args.heading_max == cosim_bench.CLOSED_LOOP_HEADING == 0.15
     for extra, match in (
         (["--duration", "inf"], "--duration"),
         (["--densities", ","], "at least"),
         (["--safety-margin", "-1"], "--safety-margin must be a finite number"),
+        (["--heading-max", "2"], "--heading-max must be in"),
     ):
         with pytest.raises(SystemExit) as exit_:
             cosim_bench.parse(["--out", str(tmp_path), "--cache", str(tmp_path), *extra])
