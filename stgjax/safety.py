@@ -219,8 +219,7 @@ def follower_shortfall(
     Args: as ``shortfall``; ``valid`` (A,) selects the followers that count
       (``metrics.distance_violations``: those a lane change moves in front of).
     """
-    delta = actors_sd - ego_sd
-    rear = valid & (delta[:, 0] <= 0) & is_lead(delta[:, 1], ego_size[1], actor_size[:, 1])
-    gap = -delta[:, 0] - (ego_size[0] + actor_size[:, 0]) / 2
+    back = jnp.array([-1.0, 1.0])  # s mirrored: the actors behind are the leads
+    rear, gap = leads(ego_sd * back, ego_size, actors_sd * back, actor_size, valid)
     need = safe_distance(actor_speed, v_ego, limits, rule)
     return jnp.max(jnp.where(rear, jnp.maximum(need - gap, 0.0), 0.0))
