@@ -1,20 +1,22 @@
 """Does the online optimisation optimise? K, comfort and jerk studies on tuning scenarios.
 
-    python benchmarks/optimiser.py [--seed 100] [--n 30] [--study iters,comfort]
+    python benchmarks/optimiser.py [--seed 100] [--n 30] [--study iters,comfort] [--keys 0,1,2]
 
 On SUMO scenarios of a tuning seed (never the benchmark's seed 0), per
-density: the median U_total (eq. 21) of STG's plans and of MFP's, the
-fraction of scenarios where STG's U_total is the lower, median risk,
-discomfort and distance of the feasible plans, the optimiser steps used
-(early stop), the median step of the returned iterate, and seconds per plan
-(steady state, the batch split over 2 host devices unless XLA_FLAGS says
-otherwise). ``--study iters`` varies K with early stopping off; ``comfort``
-compares the comfort choices (the comfort term's weight, hard jerk bounds);
-``starts`` one start against two; ``stop`` the early stop's patience and tolerance;
-``lr`` Adam's learning rate (steps used against plan quality); ``model`` the
-network's size (``MODELS``).
-Prints a Markdown table per study.
-"""
+density: the median U_total (eq. 21) of STG's plans, the share of scenarios
+where STG's plan is better than MFP's (feasible first, then the lower
+U_total: ``stats.better_share``; with ``--keys`` its range over the keys,
+and the median per-scenario spread of U_total over the keys), median risk,
+discomfort and distance of the feasible plans (the first key's), the
+optimiser steps used (early stop), the median step of the returned iterate,
+and seconds per plan (steady state, the batch split over 2 host devices
+unless XLA_FLAGS says otherwise). ``--study iters`` varies K with early
+stopping off; ``comfort`` compares the comfort choices (the comfort term's
+weight, hard jerk bounds); ``starts`` one to four starts; ``converge`` more
+steps per start (the key spread against the time); ``stop`` the early stop's
+patience and tolerance; ``lr`` Adam's learning rate (steps used against plan
+quality); ``model`` the network's size (``MODELS``).
+Prints a Markdown table per study."""
 
 from __future__ import annotations
 
@@ -63,38 +65,50 @@ def mfp_scores(batches, cfg):
     return out
 
 
-def row(label: str, cfg, batches, mfp, key) -> list[str]:
+def row(label: str, cfg, batches, mfp, keys) -> list[str]:
     import stgjax
-    from stgjax import parallel, potentials
+    from stgjax import parallel, potentials, stats
 
-    cells, u_s, u_m, wins, wall, n = [], [], [], [], 0.0, 0
+    per = {d: dict(u=[], ok=[]) for d in batches}
+    cells, wall, n = [], 0.0, 0
     extra = {"steps": [], "best": [], "feasible": 0}
     compiled = None
-    for d, b in batches.items():
-        fn, args, finish = parallel.prepare(b, cfg, key, None, "map")
-        compiled = compiled or fn.lower(*args).compile()  # same shapes for every density
-        t0 = time.perf_counter()
-        plans = jax.block_until_ready(finish(compiled(*args)))
-        wall += time.perf_counter() - t0
-        n += b.ego.shape[0]
-        ev = jax.vmap(stgjax.evaluate, in_axes=(0, 0, None))(plans.positions, b, cfg)
-        u = np.asarray(jax.vmap(potentials.u_total, in_axes=(0, 0, None))(plans.positions, b, cfg))
-        ok = np.asarray(ev.feasible)
-        extra["feasible"] += int(ok.sum())
-        extra["steps"] += np.asarray(plans.steps).tolist()
-        extra["best"] += np.asarray(plans.best_iter).tolist()
-        u_s.append(np.median(u[ok]))
-        u_m.append(np.median(mfp[d]["u"][mfp[d]["ok"]]))
-        wins.append(np.mean(u < mfp[d]["u"]))
-        risk, disc, dist = (
-            np.median(np.asarray(x)[ok]) for x in (ev.risk, ev.discomfort, ev.distance)
-        )
-        cells.append(f"{risk:.2f} / {disc:.2f} / {dist:.1f}")
+    for i, key in enumerate(keys):
+        for d, b in batches.items():
+            fn, args, finish = parallel.prepare(b, cfg, key, None, "map")
+            compiled = compiled or fn.lower(*args).compile()  # same shapes for every density
+            t0 = time.perf_counter()
+            plans = jax.block_until_ready(finish(compiled(*args)))
+            wall += time.perf_counter() - t0
+            n += b.ego.shape[0]
+            ev = jax.vmap(stgjax.evaluate, in_axes=(0, 0, None))(plans.positions, b, cfg)
+            u = jax.vmap(potentials.u_total, in_axes=(0, 0, None))(plans.positions, b, cfg)
+            per[d]["u"].append(np.asarray(u))
+            per[d]["ok"].append(np.asarray(ev.feasible))
+            extra["feasible"] += int(np.sum(ev.feasible))
+            extra["steps"] += np.asarray(plans.steps).tolist()
+            extra["best"] += np.asarray(plans.best_iter).tolist()
+            if i == 0:  # the first key's plans for the medians
+                ok = np.asarray(ev.feasible)
+                risk, disc, dist = (
+                    np.median(np.asarray(x)[ok]) for x in (ev.risk, ev.discomfort, ev.distance)
+                )
+                cells.append(f"{risk:.2f} / {disc:.2f} / {dist:.1f}")
+    u_s, wins, spreads = [], [], []
+    for d in batches:
+        u, ok = np.stack(per[d]["u"]), np.stack(per[d]["ok"])
+        u_s.append(np.median(u[0][ok[0]]))
+        better = [
+            stats.better_share(x, f, mfp[d]["u"], mfp[d]["ok"]) for x, f in zip(u, ok, strict=True)
+        ]
+        wins.append(f"{min(better):.0%}" + (f"-{max(better):.0%}" if len(keys) > 1 else ""))
+        spreads.append(f"{np.median(u.max(0) - u.min(0)):.2f}" if len(keys) > 1 else "-")
     return [
         label,
         f"{extra['feasible']}/{n}",
         " / ".join(f"{x:.1f}" for x in u_s),
-        " / ".join(f"{x:.0%}" for x in wins),
+        " / ".join(wins),
+        " / ".join(spreads),
         *cells,
         f"{np.mean(extra['steps']):.1f}",
         f"{np.median(extra['best']):.0f}",
@@ -103,7 +117,8 @@ def row(label: str, cfg, batches, mfp, key) -> list[str]:
 
 
 HEADER = (
-    "| choice | STG feasible | median U_total (low / medium / high) | STG U_total < MFP's "
+    "| choice | STG feasible | median U_total (low / medium / high) | STG better than MFP "
+    "(feasible first; range over keys) | U_total spread over keys (median) "
     "| low: risk / discomfort / distance | medium | high | steps used (mean) "
     "| best_iter (median) | s per plan |"
 )
@@ -121,13 +136,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=100, help="tuning seed (not the bench's 0)")
     ap.add_argument("--n", type=int, default=30, help="scenarios per density")
     ap.add_argument("--study", default="iters,comfort")
+    ap.add_argument(
+        "--keys", default="", help="comma list of planner PRNG keys (default: the seed alone)"
+    )
     args = ap.parse_args(argv)
     if args.seed == 0:
         print("note: seed 0 is the benchmark's seed; tune on another", file=sys.stderr)
     base = stgjax.PlannerConfig()
     batches = scenarios(args.seed, args.n)
     mfp = mfp_scores(batches, base)
-    key = jax.random.key(args.seed)
+    keys = [jax.random.key(int(k)) for k in args.keys.split(",") if k.strip()] or [
+        jax.random.key(args.seed)
+    ]
     mu = [np.median(mfp[d]["u"][mfp[d]["ok"]]) for d in DENSITIES]
     print(f"seed {args.seed}, {args.n} scenarios per density, {jax.device_count()} devices")
     print(f"MFP median U_total (low / medium / high): {' / '.join(f'{x:.1f}' for x in mu)}")
@@ -157,10 +177,19 @@ def main(argv: list[str] | None = None) -> int:
     ]
     studies["starts"] = [
         (
-            "one start (the key's weights)",
-            base.replace(optimiser=dataclasses.replace(base.optimiser, starts=1)),
-        ),
-        ("two starts (default: and the neutral plan)", base),
+            f"{n} start{'s' * (n > 1)}, patience {p}",
+            base.replace(optimiser=dataclasses.replace(base.optimiser, starts=n, patience=p)),
+        )
+        for n, p in ((1, 10), (2, 10), (3, 10), (4, 10), (4, 5))
+    ]
+    studies["converge"] = [
+        (
+            f"{n} starts, K = {k}, " + ("no early stop" if p > k else f"patience {p}, tol {t:g}"),
+            base.replace(
+                optimiser=dataclasses.replace(base.optimiser, starts=n, iters=k, patience=p, tol=t)
+            ),
+        )
+        for n, k, p, t in ((2, 25, 10**6, 1e-3), (2, 50, 15, 1e-4), (2, 100, 10**6, 1e-3))
     ]
     studies["stop"] = [
         (
@@ -186,9 +215,9 @@ def main(argv: list[str] | None = None) -> int:
         for w, n, h, m in MODELS
     ]
     for name in args.study.split(","):
-        print(f"### {name}\n\n{HEADER}\n|{'---|' * 10}")
+        print(f"### {name}\n\n{HEADER}\n|{'---|' * 11}")
         for label, cfg in studies[name]:
-            print("| " + " | ".join(row(label, cfg, batches, mfp, key)) + " |", flush=True)
+            print("| " + " | ".join(row(label, cfg, batches, mfp, keys)) + " |", flush=True)
         print()
     return 0
 

@@ -130,6 +130,13 @@ def _per_density(batches, per_all) -> tuple[dict, dict, list]:
         results[density]["STG"]["u_total_below_mfp_both_feasible"] = (
             float(np.mean(below[both])) if both.any() else None
         )
+        # in the planner's own order (feasible first, then the lower U_total)
+        results[density]["STG"]["better_than_mfp"] = stats.better_share(
+            per_all["STG"]["u_total"][sl],
+            per_all["STG"]["feasible"][sl],
+            per_all["MFP"]["u_total"][sl],
+            per_all["MFP"]["feasible"][sl],
+        )
         for i in np.flatnonzero(~per_all["STG"]["feasible"][sl]):
             j = start + i
             cause = (
@@ -242,7 +249,10 @@ def _key_spread(batches, all_sc, cfg, per_all, again, keys) -> dict:
     out, start = {}, 0
     for density, b in batches.items():
         sl = slice(start, start + b.ego.shape[0])
-        out[density] = stats.key_spread(u[:, sl], ok[:, sl], per_all["MFP"]["u_total"][sl])
+        mfp = per_all["MFP"]
+        out[density] = stats.key_spread(
+            u[:, sl], ok[:, sl], mfp["u_total"][sl], mfp["feasible"][sl]
+        )
         start = sl.stop
     return out
 

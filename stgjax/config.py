@@ -141,9 +141,12 @@ class OptimiserConfig:
       restarts: when no iterate is feasible, re-initialise the weights (from
         ``fold_in(key, r)``) and optimise again, at most this many times.
       starts: initialisations always optimised, the best plan kept: the
-        random weights of the key and (from 2) the neutral plan. One start
-        leaves the plan to the luck of the key (median high-density U_total
-        125-141 over four keys on 30 SUMO scenarios of seed 7).
+        random weights of the key, (from 2) the neutral plan and (from 3) the
+        random weights of ``fold_in(key, r)``. One start leaves the plan to
+        the luck of the key (median high-density U_total 125-141 over four
+        keys on 30 SUMO scenarios of seed 7); three (the default since 2)
+        won more scenarios against MFP on the tuning seeds 5 and 7 for 1.35x
+        the steps (``benchmarks/RESULTS.md``).
       patience, tol: early stop: an attempt ends once its best objective
         (feasible first) has fallen by less than ``tol`` (relative) over
         ``patience`` consecutive steps; ``patience >= iters`` never stops early.
@@ -153,7 +156,7 @@ class OptimiserConfig:
     learning_rate: float = 3e-3
     clip_norm: float = 10.0
     restarts: int = 2
-    starts: int = 2
+    starts: int = 3
     patience: int = 10
     tol: float = 1e-3
 

@@ -114,24 +114,46 @@ def markdown(report_: dict) -> str:
     return "\n".join(lines)
 
 
-def key_spread(u_total: np.ndarray, feasible: np.ndarray, mfp_u_total: np.ndarray) -> dict:
+def better_share(
+    u_total: np.ndarray, feasible: np.ndarray, rival_u_total: np.ndarray, rival_feasible: np.ndarray
+) -> float:
+    """The share of scenarios (n,) where a plan beats the rival's in the
+    planner's own order (``planner.better``): feasible where the rival's is
+    not, or both feasible and the lower U_total. A rival's infeasible plan
+    never wins on its U_total (it may be cheap because it breaks a limit)."""
+    ok, rival_ok = np.asarray(feasible, bool), np.asarray(rival_feasible, bool)
+    below = np.asarray(u_total, float) < np.asarray(rival_u_total, float)
+    return float(np.mean(ok & (~rival_ok | below)))
+
+
+def key_spread(
+    u_total: np.ndarray,
+    feasible: np.ndarray,
+    mfp_u_total: np.ndarray,
+    mfp_feasible: np.ndarray | None = None,
+) -> dict:
     """How much STG's plans depend on the PRNG key, over one density.
 
     Args:
       u_total: (K, n) STG's U_total with each of K keys; feasible: (K, n) bool.
-      mfp_u_total: (n,) MFP's U_total on the same scenarios.
+      mfp_u_total: (n,) MFP's U_total on the same scenarios; mfp_feasible:
+        (n,) bool, whether MFP's plan is feasible (default: all).
 
     Returns: ``spread``, the median over scenarios of max - min U_total
     across keys (with its bootstrap interval); per key, the median U_total
-    of the feasible plans and the share of scenarios below MFP's.
+    of the feasible plans, the share of scenarios below MFP's U_total
+    (``below_mfp``, feasibility ignored) and the share better than MFP's
+    plan (``better_than_mfp``, ``better_share``).
     """
     u = np.asarray(u_total, float)
     ok = np.asarray(feasible, bool)
     mfp = np.asarray(mfp_u_total, float)
+    mfp_ok = np.ones(mfp.shape, bool) if mfp_feasible is None else np.asarray(mfp_feasible, bool)
     return dict(
         spread=median_ci(u.max(0) - u.min(0)),
         median=[float(np.median(x[f])) if f.any() else None for x, f in zip(u, ok, strict=True)],
         below_mfp=[float(np.mean(x < mfp)) for x in u],
+        better_than_mfp=[better_share(x, f, mfp, mfp_ok) for x, f in zip(u, ok, strict=True)],
     )
 
 
@@ -139,11 +161,12 @@ def spread_markdown(keys: list[int], per_density: dict) -> str:
     """The key-spread table of ``key_spread`` results per density."""
     lines = [
         "| density | median spread of U_total over keys [95% CI] | median U_total per key "
-        "| U_total below MFP per key |",
-        "|---|---|---|---|",
+        "| U_total below MFP per key | better than MFP per key (feasible first) |",
+        "|---|---|---|---|---|",
     ]
     for density, r in per_density.items():
         med = ", ".join("-" if m is None else f"{m:.1f}" for m in r["median"])
         below = ", ".join(f"{b:.0%}" for b in r["below_mfp"])
-        lines.append(f"| {density} | {_span(r['spread'])} | {med} | {below} |")
+        better = ", ".join(f"{b:.0%}" for b in r.get("better_than_mfp", ()))
+        lines.append(f"| {density} | {_span(r['spread'])} | {med} | {below} | {better} |")
     return f"Keys {', '.join(map(str, keys))}.\n\n" + "\n".join(lines)

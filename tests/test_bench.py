@@ -129,6 +129,11 @@ def test_summary_is_recomputed_from_per_scenario_metrics(quick):
         below = np.asarray(stg["u_total"]) < np.asarray(mfp["u_total"])
         want = float(below[both].mean()) if both.any() else None
         assert report["results"][density]["STG"]["u_total_below_mfp_both_feasible"] == want
+        # feasible first: STG wins where only its plan is feasible, or both are and
+        # its U_total is the lower
+        stg_ok = np.asarray(stg["feasible"], bool)
+        want = np.mean(stg_ok & (~np.asarray(mfp["feasible"], bool) | below))
+        assert report["results"][density]["STG"]["better_than_mfp"] == pytest.approx(want)
 
 
 def test_summarize_by_hand():

@@ -43,6 +43,14 @@ def test_key_spread_by_hand():
     assert r["spread"][0] == 1.0  # spreads 1, 0, 2
     assert r["median"] == [3.0, 2.0]
     assert r["below_mfp"] == pytest.approx([1 / 3, 1 / 3])  # 1 < 1.5; 1 < 2
+    assert r["better_than_mfp"] == pytest.approx([1 / 3, 1 / 3])  # all feasible: the same
+    # key 0's first plan infeasible, MFP's second and third infeasible: key 0 wins
+    # scenarios 1 and 2 (only its plan is feasible), key 1 wins 1 and 2 as well
+    ok = np.array([[False, True, True], [True, True, True]])
+    r = stats.key_spread(u, ok, np.array([1.5, 4.0, 2.0]), np.array([True, False, False]))
+    assert r["better_than_mfp"] == pytest.approx([2 / 3, 2 / 3])
+    assert r["below_mfp"] == pytest.approx([1 / 3, 1 / 3])  # feasibility ignored
+    assert r["median"] == [4.0, 2.0]  # key 0: the feasible 5 and 3
 
 
 def test_closed_loop_pairs_runs_of_one_scenario_by_hand():
