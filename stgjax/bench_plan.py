@@ -37,17 +37,8 @@ def init_distributed(args: argparse.Namespace) -> None:
 
 
 def set_devices(n: int | None) -> None:
-    """Asks for ``n`` CPU devices (default 2) before the backend starts.
-
-    Also lets a collective wait up to an hour for the other device's thread
-    (XLA's CPU default is 40 s, then it aborts the process): on a loaded
-    machine one device can fall that far behind, which killed a 10-minute
-    bench run in its MFP phase."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_collective_call_terminate_timeout_seconds" not in flags:
-        wait = "--xla_cpu_collective_call_terminate_timeout_seconds=3600"
-        os.environ["XLA_FLAGS"] = f"{flags} {wait}".strip()
-    if "xla_force_host_platform_device_count" in flags:
+    """Asks for ``n`` CPU devices (default 2) before the backend starts."""
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
         return
     try:
         jax.config.update("jax_num_cpu_devices", n or 2)

@@ -198,18 +198,3 @@ def test_closed_loop_workers_end_when_the_bench_is_killed(tmp_path):
     else:
         os.kill(worker, signal.SIGKILL)
         raise AssertionError(f"worker {worker} outlived its killed parent by 10 s")
-
-
-def test_set_devices_lets_collectives_wait_on_a_loaded_machine(monkeypatch):
-    from stgjax import bench_plan
-
-    flag = "xla_cpu_collective_call_terminate_timeout_seconds"
-    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
-    bench_plan.set_devices(2)
-    got = os.environ["XLA_FLAGS"].split()
-    assert got[0] == "--xla_force_host_platform_device_count=2"
-    assert f"--{flag}=3600" in got
-    # the user's own value is kept
-    monkeypatch.setenv("XLA_FLAGS", f"--{flag}=5")
-    bench_plan.set_devices(2)
-    assert os.environ["XLA_FLAGS"] == f"--{flag}=5"
