@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 
@@ -146,10 +145,14 @@ def plan_stg(all_sc, cfg, key, devices, clock: Clock) -> tuple[Any, dict, Any]:
             for sl in pieces:
                 _, args, finish = call(sl, k)
                 m = sl.stop - sl.start
-                done = jax.block_until_ready(finish(compiled(*args)))
+                # to the host: an eager jnp.concatenate of the calls' plans, each
+                # sharded over the devices, is an XLA program with a collective
+                # that deadlocked between the two CPU devices (and aborted the
+                # process after XLA's 40 s once it ran during the next phase)
+                done = jax.device_get(finish(compiled(*args)))
                 out.append(jax.tree.map(lambda y, m=m: y[:m], done))
                 bar.update(m)
-        return jax.tree.map(lambda *x: jnp.concatenate(x), *out)
+        return jax.tree.map(lambda *x: np.concatenate(x), *out)
 
     t0 = time.perf_counter()
     plans = plan_all(key)
