@@ -120,7 +120,7 @@ def test_early_stop_ends_a_converged_attempt():
     assert int(p.best_iter) <= steps
 
 
-def test_two_starts_keep_the_better_of_the_random_and_the_neutral_plan():
+def test_the_starts_keep_the_best_of_the_random_the_neutral_and_a_second_random_plan():
     sc = SCENARIOS[1]
     two = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, starts=2, restarts=0))
     one = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, restarts=0))
@@ -132,6 +132,17 @@ def test_two_starts_keep_the_better_of_the_random_and_the_neutral_plan():
     neutral = stgjax.replan(sc, two, params, opt_state)
     want = min(float(random.objective), float(neutral.objective))
     np.testing.assert_allclose(float(best.objective), want, rtol=1e-3)
+    # a third start (the default's): the random weights of fold_in(key, 2), the
+    # best of the three kept (all three feasible here, so the lowest objective)
+    three = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, starts=3, restarts=0))
+    params, opt_state = planner._init(sc, three, jax.random.fold_in(jax.random.key(0), 2))
+    third = stgjax.replan(sc, three, params, opt_state)
+    got = stgjax.plan(sc, three)
+    assert int(got.attempts) == 3
+    assert all(bool(p.feasible) for p in (random, neutral, third, got))
+    want = min(want, float(third.objective))
+    np.testing.assert_allclose(float(got.objective), want, rtol=1e-3)
+    assert int(got.steps) == int(best.steps) + int(third.steps)
 
 
 def test_objective_is_u_total_plus_the_comfort_term():
