@@ -144,9 +144,9 @@ class OptimiserConfig:
         random weights of the key, (from 2) the neutral plan and (from 3) the
         random weights of ``fold_in(key, r)``. One start leaves the plan to
         the luck of the key (median high-density U_total 125-141 over four
-        keys on 30 SUMO scenarios of seed 7); three (the default since 2)
-        won more scenarios against MFP on the tuning seeds 5 and 7 for 1.35x
-        the steps (``benchmarks/RESULTS.md``).
+        keys on 30 SUMO scenarios of seed 7); three (the default; two
+        before) won more scenarios against MFP on the tuning seeds 5 and 7
+        for 1.5x the steps and 1.24-1.37x the time (``benchmarks/RESULTS.md``).
       patience, tol: early stop: an attempt ends once its best objective
         (feasible first) has fallen by less than ``tol`` (relative) over
         ``patience`` consecutive steps; ``patience >= iters`` never stops early.
