@@ -87,9 +87,7 @@ def markdown(report: dict) -> str:
         )
         + "; STG's plan better than MFP's (feasible first, then the lower U_total; MFP's "
         "infeasible fallback never wins): "
-        + ", ".join(
-            f"{d} {r['STG'].get('better_than_mfp', 0):.0%}" for d, r in report["results"].items()
-        )
+        + ", ".join(f"{d} {r['STG']['better_than_mfp']:.0%}" for d, r in report["results"].items())
         + f". Optimiser steps used per plan: mean {t['stg_steps_mean']:.1f}, "
         f"max {t['stg_steps_max']} (early stop; restarts included).",
         "",

@@ -58,6 +58,14 @@ CLOSED_LOOP_MARGIN = 1.0
 CLOSED_LOOP_HEADING = 0.15
 
 
+def loop_config(safety_margin: float, heading_max: float):
+    """The planners' ``PlannerConfig`` of a closed-loop job: the margin [m]
+    and the heading bound [rad] (0: none) of ``add_loop_arguments``."""
+    import stgjax
+
+    return stgjax.PlannerConfig(safety_margin=safety_margin, heading_max=heading_max or None)
+
+
 @dataclasses.dataclass(frozen=True)
 class Job:
     density: str
@@ -71,7 +79,7 @@ class Job:
     cache: str | None
     stress: str | None = None  # a ``STRESS`` event, or None
     safety_margin: float = 0.0  # PlannerConfig.safety_margin [m] of every planner
-    heading_max: float | None = None  # PlannerConfig.heading_max [rad] of every planner
+    heading_max: float = 0.0  # PlannerConfig.heading_max [rad] of every planner (0: none)
 
     @property
     def name(self) -> str:
@@ -103,9 +111,7 @@ def _one(job: Job, out: str, keep_trajectory: bool) -> dict:
         )
         scenario = stgjax.index(batch, job.index)
         cc = cosim.CosimConfig(job.duration, job.execute, job.replan_iters)
-        cfg = stgjax.PlannerConfig(
-            safety_margin=job.safety_margin, heading_max=job.heading_max or None
-        )
+        cfg = loop_config(job.safety_margin, job.heading_max)
         r = cosim.run(scenario, job.planner, cfg, cc, events=stress_event(job.stress))
         result = dict(dataclasses.asdict(job), **runs.score(r, scenario), ended=r.ended)
         result["events"] = list(r.events)

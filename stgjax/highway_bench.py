@@ -24,7 +24,13 @@ from pathlib import Path
 import numpy as np
 
 from stgjax import atomic
-from stgjax.cosim_bench import add_loop_arguments, check_loop_arguments, finished, run_jobs
+from stgjax.cosim_bench import (
+    add_loop_arguments,
+    check_loop_arguments,
+    finished,
+    loop_config,
+    run_jobs,
+)
 from stgjax.cosim_report import BOX_METRICS, box_values, markdown, summarize
 
 
@@ -48,15 +54,12 @@ class Job:
 
 def _one(job: Job, out: str, keep_trajectory: bool = False) -> dict:
     """Runs one job in a worker; its JSON lands in OUT/runs."""
-    import stgjax
     from stgjax import highway, runs
 
     del keep_trajectory  # no animations here
     t0 = time.perf_counter()
     try:
-        cfg = stgjax.PlannerConfig(
-            safety_margin=job.safety_margin, heading_max=job.heading_max or None
-        )
+        cfg = loop_config(job.safety_margin, job.heading_max)
         r, scene = highway.run(
             job.density, job.seed, job.planner, cfg, duration=job.duration,
             execute=job.execute, replan_iters=job.replan_iters,

@@ -130,14 +130,14 @@ def key_spread(
     u_total: np.ndarray,
     feasible: np.ndarray,
     mfp_u_total: np.ndarray,
-    mfp_feasible: np.ndarray | None = None,
+    mfp_feasible: np.ndarray,
 ) -> dict:
     """How much STG's plans depend on the PRNG key, over one density.
 
     Args:
       u_total: (K, n) STG's U_total with each of K keys; feasible: (K, n) bool.
       mfp_u_total: (n,) MFP's U_total on the same scenarios; mfp_feasible:
-        (n,) bool, whether MFP's plan is feasible (default: all).
+        (n,) bool, whether MFP's plan is feasible.
 
     Returns: ``spread``, the median over scenarios of max - min U_total
     across keys (with its bootstrap interval); per key, the median U_total
@@ -148,12 +148,11 @@ def key_spread(
     u = np.asarray(u_total, float)
     ok = np.asarray(feasible, bool)
     mfp = np.asarray(mfp_u_total, float)
-    mfp_ok = np.ones(mfp.shape, bool) if mfp_feasible is None else np.asarray(mfp_feasible, bool)
     return dict(
         spread=median_ci(u.max(0) - u.min(0)),
         median=[float(np.median(x[f])) if f.any() else None for x, f in zip(u, ok, strict=True)],
         below_mfp=[float(np.mean(x < mfp)) for x in u],
-        better_than_mfp=[better_share(x, f, mfp, mfp_ok) for x, f in zip(u, ok, strict=True)],
+        better_than_mfp=[better_share(x, f, mfp, mfp_feasible) for x, f in zip(u, ok, strict=True)],
     )
 
 
@@ -167,6 +166,6 @@ def spread_markdown(keys: list[int], per_density: dict) -> str:
     for density, r in per_density.items():
         med = ", ".join("-" if m is None else f"{m:.1f}" for m in r["median"])
         below = ", ".join(f"{b:.0%}" for b in r["below_mfp"])
-        better = ", ".join(f"{b:.0%}" for b in r.get("better_than_mfp", ()))
+        better = ", ".join(f"{b:.0%}" for b in r["better_than_mfp"])
         lines.append(f"| {density} | {_span(r['spread'])} | {med} | {below} | {better} |")
     return f"Keys {', '.join(map(str, keys))}.\n\n" + "\n".join(lines)

@@ -39,7 +39,7 @@ def test_median_interval_covers_the_median_and_shrinks_with_n():
 
 def test_key_spread_by_hand():
     u = np.array([[1.0, 5.0, 3.0], [2.0, 5.0, 1.0]])
-    r = stats.key_spread(u, np.ones_like(u, bool), mfp_u_total=np.array([1.5, 4.0, 2.0]))
+    r = stats.key_spread(u, np.ones_like(u, bool), np.array([1.5, 4.0, 2.0]), np.ones(3, bool))
     assert r["spread"][0] == 1.0  # spreads 1, 0, 2
     assert r["median"] == [3.0, 2.0]
     assert r["below_mfp"] == pytest.approx([1 / 3, 1 / 3])  # 1 < 1.5; 1 < 2
