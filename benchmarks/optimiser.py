@@ -12,7 +12,8 @@ optimiser steps used (early stop), the median step of the returned iterate,
 and seconds per plan (steady state, the batch split over 2 host devices
 unless XLA_FLAGS says otherwise). ``--study iters`` varies K with early
 stopping off; ``comfort`` compares the comfort choices (the comfort term's
-weight, hard jerk bounds); ``starts`` one to four starts; ``converge`` more
+weight, hard jerk bounds); ``starts`` one to four starts; ``fit`` the start fitted to MFP's plan
+(``OptimiserConfig.fit_steps``) against random starts; ``converge`` more
 steps per start (the key spread against the time); ``stop`` the early stop's
 patience and tolerance; ``lr`` Adam's learning rate (steps used against plan
 quality); ``model`` the network's size (``MODELS``).
@@ -181,6 +182,14 @@ def main(argv: list[str] | None = None) -> int:
             base.replace(optimiser=dataclasses.replace(base.optimiser, starts=n, patience=p)),
         )
         for n, p in ((1, 10), (2, 10), (3, 10), (4, 10), (4, 5))
+    ]
+    opt = base.optimiser
+    studies["fit"] = [
+        (
+            f"{n} starts, " + (f"fit to MFP in {f} steps" if f else "no MFP start"),
+            base.replace(optimiser=dataclasses.replace(opt, starts=n, fit_steps=f)),
+        )
+        for n, f in ((2, 0), (3, 0), (2, 15), (2, 30), (3, 30))
     ]
     studies["converge"] = [
         (

@@ -140,13 +140,18 @@ class OptimiserConfig:
       clip_norm: global gradient-norm clip applied before Adam.
       restarts: when no iterate is feasible, re-initialise the weights (from
         ``fold_in(key, r)``) and optimise again, at most this many times.
-      starts: initialisations always optimised, the best plan kept: the
-        random weights of the key, (from 2) the neutral plan and (from 3) the
-        random weights of ``fold_in(key, r)``. One start leaves the plan to
-        the luck of the key (median high-density U_total 125-141 over four
-        keys on 30 SUMO scenarios of seed 7); three (the default; two
-        before) won more scenarios against MFP on the tuning seeds 5 and 7
-        for 1.5x the steps and 1.24-1.37x the time (``benchmarks/RESULTS.md``).
+      starts: initialisations always optimised, the best plan kept: (1) the
+        best MFP candidate (the key's weights fitted to it, ``fit_steps``;
+        with 0 the key's random weights), (2) the neutral plan, (3 on) the
+        random weights of ``fold_in(key, r)``. Two (the default; before,
+        three without the MFP start) beat MFP in more of the tuning
+        scenarios (seed 5: 83 / 93 / 90% against 83 / 80 / 77%) in about the
+        time of three (``benchmarks/RESULTS.md``, "A start from MFP's plan").
+      fit_steps: Adam steps that fit the first start to the best MFP
+        candidate (``baselines.frenet``: each step's next position from the
+        candidate's state against the candidate's, ``objective.teacher_forced``)
+        before the objective is optimised from there; 0: no such start (no
+        MFP in the program).
       patience, tol: early stop: an attempt ends once its best objective
         (feasible first) has fallen by less than ``tol`` (relative) over
         ``patience`` consecutive steps; ``patience >= iters`` never stops early.
@@ -156,15 +161,16 @@ class OptimiserConfig:
     learning_rate: float = 3e-3
     clip_norm: float = 10.0
     restarts: int = 2
-    starts: int = 3
+    starts: int = 2
+    fit_steps: int = 30
     patience: int = 10
     tol: float = 1e-3
 
     def __post_init__(self):
-        for name in ("iters", "patience"):
+        for name, least in (("iters", 1), ("patience", 1), ("fit_steps", 0)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-                raise ValueError(f"OptimiserConfig.{name}={value!r} must be an int >= 1")
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < least:
+                raise ValueError(f"OptimiserConfig.{name}={value!r} must be an int >= {least}")
         if (
             isinstance(self.starts, bool)
             or not isinstance(self.starts, numbers.Integral)

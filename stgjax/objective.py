@@ -100,25 +100,12 @@ def rollout_sown(
     without)."""
     net = STGNet(cfg.model)
     reach_s = potentials.reach(scenario)
-    # the planner's margin beyond the safe distances (none: the same program as before)
-    margin = {"slack": -cfg.safety_margin} if cfg.safety_margin else {}
 
     def step(state, xs):
         act, spd, val, act_next, val_next, probe = xs
-        c = behavior.constraints_at(
-            state[:2], act, spd, val, scenario, ego_speed=state[2], rule=cfg.safety, **margin
-        )
-        v_s, v_d = graph.virtual_nodes(state, c, scenario, cfg)
-        g = graph.build_graph(state[:4], act_next, val_next, v_s, v_d, cfg.dt)
-        if probe is None:
-            (y, attention), sown = net.apply(params, g, v_s, v_d), None
-        else:
-            variables = {**params, "perturbations": probe}
-            (y, attention), written = net.apply(variables, g, v_s, v_d, mutable="intermediates")
-            sown = written["intermediates"]
+        y, attention, s_dot_max, sown = _decide(net, params, state, xs[:5], scenario, cfg, probe)
         vel = (y - state[:2]) / cfg.dt
         acc = (vel - state[2:4]) / cfg.dt
-        _, s_dot_max = behavior.speed_window(c, scenario.task)
         u_o, u_v = potentials.step_potentials(
             y, vel[0], s_dot_max, act_next, val_next, reach_s, cfg.potential
         )
@@ -141,6 +128,50 @@ def rollout_sown(
     off_path = jnp.where(scenario.task == FSPS, jnp.sum(ys[:, 1] ** 2), 0.0)
     loss = u_total + cfg.comfort * jnp.sum(jerk**2) + cfg.path_weight * off_path
     return Rollout(positions, u_o, u_v, jerk, attention, u_total, loss), sown
+
+
+def _decide(net, params, state, xs, scenario, cfg, probe=None):
+    """One step of the network from ``state`` (6,) (s, d, velocities,
+    accelerations): (y (2,) the next (s, d) [m], attention (A,), s_dot_max of
+    the speed window, the sown inputs or None). ``xs``: the actors' (A, 2)
+    centres, (A,) speeds and validity now, centres and validity next."""
+    act, spd, val, act_next, val_next = xs
+    # the planner's margin beyond the safe distances (none: the same program as before)
+    margin = {"slack": -cfg.safety_margin} if cfg.safety_margin else {}
+    c = behavior.constraints_at(
+        state[:2], act, spd, val, scenario, ego_speed=state[2], rule=cfg.safety, **margin
+    )
+    v_s, v_d = graph.virtual_nodes(state, c, scenario, cfg)
+    g = graph.build_graph(state[:4], act_next, val_next, v_s, v_d, cfg.dt)
+    if probe is None:
+        (y, attention), sown = net.apply(params, g, v_s, v_d), None
+    else:
+        variables = {**params, "perturbations": probe}
+        (y, attention), written = net.apply(variables, g, v_s, v_d, mutable="intermediates")
+        sown = written["intermediates"]
+    _, s_dot_max = behavior.speed_window(c, scenario.task)
+    return y, attention, s_dot_max, sown
+
+
+def teacher_forced(params: Any, scenario: Scenario, cfg: PlannerConfig, positions: jax.Array):
+    """(N, 2) [m]: the network's next (s, d) from every state of the reference
+    trajectory ``positions`` (N+1, 2) (teacher forcing: the steps are
+    independent, one vmapped network call instead of ``rollout``'s scan).
+    Velocities and accelerations of the reference by finite differences from
+    the scenario's ego state, as ``rollout`` forms them."""
+    vel = jnp.concatenate([scenario.ego[None, 2:4], jnp.diff(positions, axis=0) / cfg.dt])
+    acc = jnp.concatenate([scenario.ego_accel[None], jnp.diff(vel, axis=0) / cfg.dt])
+    states = jnp.concatenate([positions, vel, acc], axis=-1)[:-1]
+    xs = (
+        scenario.actors[:-1],
+        scenario.actor_speed[:-1],
+        scenario.actor_valid[:-1],
+        scenario.actors[1:],
+        scenario.actor_valid[1:],
+    )
+    net = STGNet(cfg.model)
+    decide = lambda state, x: _decide(net, params, state, x, scenario, cfg)[0]  # noqa: E731
+    return jax.vmap(decide)(states, xs)
 
 
 def make_probes(scenario: Scenario, cfg: PlannerConfig) -> Any:

@@ -8,8 +8,9 @@ best feasible iterate.
 ``plan_scenario`` is that function traceable; ``parallel.plan_batch`` runs it
 over a batch and ``closed_loop.drive`` in receding horizon.
 
-"Online" means there is no training set: each scenario's weights start from the
-same initialisation (the key) and are fitted to that scenario's own rollout.
+"Online" means there is no training set: each scenario's weights start from
+the same initialisations (``_start``: the key's weights fitted to MFP's plan,
+the neutral plan, random draws) and are fitted to that scenario's own rollout.
 Replanning warm-starts from the previous weights (``replanning``).
 """
 
@@ -26,6 +27,7 @@ import numpy as np
 import optax
 
 from stgjax import checks, metrics, objective
+from stgjax.baselines import frenet
 from stgjax.config import PlannerConfig
 from stgjax.model import STGNet
 from stgjax.types import Plan, Scenario
@@ -57,6 +59,50 @@ def _init(
 ) -> tuple[Any, Any]:
     variables = STGNet(cfg.model).init(key, *objective.first_graph(scenario, cfg))
     params = _neutral({"params": variables["params"]}, neutral)
+    return params, optimiser(cfg).init(params)
+
+
+FIT_LEARNING_RATE = 1e-2  # Adam's step size while fitting a start to MFP's plan
+
+
+def _fit_to_mfp(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Any:
+    """The weights ``params`` after ``fit_steps`` Adam steps on the squared
+    distance [m^2], summed over the horizon, between each step's next
+    position from the best MFP candidate's state (``objective.teacher_forced``)
+    and that candidate's (``frenet``: feasible first, then the lowest
+    U_total), in the planner's frame (``objective.shift``)."""
+    shifted, _ = objective.shift(scenario)
+    target = frenet.best_candidate(shifted, cfg).positions  # (N+1, 2)
+    tx = optax.adam(FIT_LEARNING_RATE)
+
+    def tracking(p):
+        return jnp.sum((objective.teacher_forced(p, shifted, cfg, target) - target[1:]) ** 2)
+
+    def step(_, carry):
+        p, s = carry
+        updates, s = tx.update(jax.grad(tracking)(p), s, p)
+        return optax.apply_updates(p, updates), s
+
+    steps = cfg.optimiser.fit_steps
+    return jax.lax.fori_loop(0, steps, step, (params, tx.init(params)))[0]
+
+
+def _start(r: jax.Array, scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> tuple[Any, Any]:
+    """The weights and Adam state attempt ``r`` starts from (``plan_scenario``),
+    all from the weights of ``fold_in(key, r)``: r = 0 MFP's plan (the
+    output layer zeroed, then fitted to it, ``_fit_to_mfp``), or with
+    ``fit_steps = 0`` those random weights; r = 1 the neutral plan
+    (``_neutral``); r >= 2 the random weights. (r < 0, a warm attempt, takes
+    r = 0's shapes.) Only attempt 0 runs the fit: a ``cond``, which
+    ``lax.map`` and the attempts' ``while_loop`` skip elsewhere (under
+    ``vmap`` every attempt pays for it)."""
+    r = jnp.maximum(r, 0)
+    fit = cfg.optimiser.fit_steps > 0
+    params, _ = _init(
+        scenario, cfg, jax.random.fold_in(key, r), neutral=(r == 1) | ((r == 0) & fit)
+    )
+    if fit:
+        params = jax.lax.cond(r == 0, lambda p: _fit_to_mfp(p, scenario, cfg), lambda p: p, params)
     return params, optimiser(cfg).init(params)
 
 
@@ -203,9 +249,10 @@ def plan_scenario(
     Optimises from ``starts`` initialisations, and while no iterate is
     feasible from more, up to ``1 + restarts`` in all, keeping the best plan
     (feasible first, then the lower objective). Attempt 0 starts from the
-    weights of ``fold_in(key, 0)``, attempt 1 from the neutral plan
+    best MFP candidate (the network fitted to it; ``fit_steps = 0``: the
+    random weights of ``fold_in(key, 0)``), attempt 1 from the neutral plan
     (``_neutral``: the middle of every window, lane- and speed-keeping), the
-    others from ``fold_in(key, r)``.
+    others from the random weights of ``fold_in(key, r)`` (``_start``).
 
     With ``warm`` on, a warm attempt (``warm.iters`` steps from its weights)
     comes first, and the attempts from scratch follow only when its plan is
@@ -217,9 +264,7 @@ def plan_scenario(
     o = cfg.optimiser
 
     def attempt(r):
-        params, opt_state = _init(
-            scenario, cfg, jax.random.fold_in(key, jnp.maximum(r, 0)), neutral=r == 1
-        )
+        params, opt_state = _start(r, scenario, cfg, key)
         if warm is None:
             return _optimise(params, opt_state, scenario, cfg).replace(attempts=r + 1)
         hot = warm.on & (r < 0)
@@ -332,7 +377,7 @@ def plan(
       scenario: one ``Scenario`` (no leading axis).
       cfg: the frozen ``PlannerConfig`` (default ``PlannerConfig()``).
       key: PRNG key; attempt r initialises the weights from ``fold_in(key, r)``
-        (default ``key(0)``).
+        (default ``key(0)``; ``_start``).
 
     Returns:
       ``Plan`` with positions (N+1, 2), velocities, attention (N, A), loss,

@@ -58,7 +58,7 @@ def test_jit_equals_eager():
     sc = traffic_scenario(40)
     jitted = mfp.frenet_plan(sc, SMALL)
     with jax.disable_jit():
-        eager = mfp._frenet_plan(sc, SMALL, mfp.MFPConfig())
+        eager = mfp.best_candidate(sc, SMALL)
     np.testing.assert_allclose(jitted.positions, eager.positions, rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(jitted.cost, eager.cost, rtol=1e-5)
 

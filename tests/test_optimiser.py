@@ -121,6 +121,7 @@ def test_early_stop_ends_a_converged_attempt():
 
 
 def test_the_starts_keep_the_best_of_the_random_the_neutral_and_a_second_random_plan():
+    # without the MFP start (SMALL: fit_steps = 0) attempt 0 is the key's draw
     sc = SCENARIOS[1]
     two = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, starts=2, restarts=0))
     one = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, restarts=0))
@@ -143,6 +144,76 @@ def test_the_starts_keep_the_best_of_the_random_the_neutral_and_a_second_random_
     want = min(want, float(third.objective))
     np.testing.assert_allclose(float(got.objective), want, rtol=1e-3)
     assert int(got.steps) == int(best.steps) + int(third.steps)
+
+
+# the default's two starts (MFP's plan and the neutral plan), with a short fit
+FIT = SMALL.replace(
+    optimiser=dataclasses.replace(SMALL.optimiser, starts=2, restarts=0, fit_steps=10)
+)
+
+
+def _distance(params, shifted, target):
+    """Mean distance [m] between the rollout of ``params`` and ``target``."""
+    out = objective.rollout(params, shifted, FIT)
+    return float(jnp.mean(jnp.linalg.norm(out.positions - target, axis=-1)))
+
+
+def test_the_first_start_is_the_network_fitted_to_the_best_mfp_candidate():
+    from stgjax.baselines import frenet
+
+    sc = SCENARIOS[1]
+    shifted, _ = objective.shift(sc)
+    target = frenet.best_candidate(shifted, FIT).positions
+    fitted, _ = planner._start(jnp.int32(0), sc, FIT, jax.random.key(3))
+    # before the fit: the neutral plan of the same weights (the output layer zeroed)
+    unfitted = planner._neutral(
+        planner._init(sc, FIT, jax.random.fold_in(jax.random.key(3), 0))[0], True
+    )
+    before, after = _distance(unfitted, shifted, target), _distance(fitted, shifted, target)
+    assert before > 0.5 and after < 0.5 * before, (before, after)
+    # no fit: attempt 0 is the key's random draw, as without the MFP start
+    draw, _ = planner._start(jnp.int32(0), sc, SMALL, jax.random.key(3))
+    want, _ = planner._init(sc, SMALL, jax.random.fold_in(jax.random.key(3), 0))
+    for a, b in zip(jax.tree.leaves(draw), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_default_starts_keep_the_better_of_the_mfp_start_and_the_neutral_plan():
+    sc = SCENARIOS[2]
+    key = jax.random.key(0)
+    got = stgjax.plan(sc, FIT, key)
+    assert int(got.attempts) == 2
+    # each start alone: the same optimisation from its weights (replan)
+    singles = []
+    for r in (0, 1):
+        params, opt_state = planner._start(jnp.int32(r), sc, FIT, key)
+        singles.append(stgjax.replan(sc, FIT, params, opt_state))
+    assert all(bool(p.feasible) for p in (got, *singles))
+    want = min(float(p.objective) for p in singles)
+    np.testing.assert_allclose(float(got.objective), want, rtol=1e-3)
+    assert int(got.steps) == sum(int(p.steps) for p in singles)
+    # the slot order still changes nothing (MFP's plan is fitted in the
+    # planner's frame, objective.shift)
+    perm = np.random.default_rng(1).permutation(sc.max_actors)
+    permuted = sc.replace(
+        actors=sc.actors[:, perm],
+        actor_speed=sc.actor_speed[:, perm],
+        actor_valid=sc.actor_valid[:, perm],
+        actor_size=sc.actor_size[perm],
+    )
+    again = stgjax.plan(permuted, FIT, key)
+    np.testing.assert_allclose(again.positions, got.positions, rtol=0, atol=1e-6)
+
+
+def test_teacher_forcing_the_network_along_its_own_rollout_gives_the_rollout():
+    # independent steps from the rollout's own states give back its positions:
+    # the finite differences and the step inputs match rollout's
+    sc = SCENARIOS[3]
+    shifted, _ = objective.shift(sc)
+    params, _ = planner._init(sc, FIT, jax.random.key(4))
+    out = objective.rollout(params, shifted, FIT)
+    again = objective.teacher_forced(params, shifted, FIT, out.positions)
+    np.testing.assert_allclose(again, out.positions[1:], atol=1e-4)
 
 
 def test_objective_is_u_total_plus_the_comfort_term():

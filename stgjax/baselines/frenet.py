@@ -163,7 +163,8 @@ def frenet_plan(
     return _frenet_plan_jit(scenario.replace(meta=()), cfg, mfp)
 
 
-def _frenet_plan(scenario: Scenario, cfg: PlannerConfig, mfp: MFPConfig) -> MFPPlan:
+def best_candidate(scenario: Scenario, cfg: PlannerConfig, mfp: MFPConfig = MFPConfig()) -> MFPPlan:
+    """``frenet_plan`` traceable (no jit): also STG's first start (``planner._start``)."""
     positions, ok, terminal = candidates(scenario, cfg, mfp)
     feasible = jax.vmap(metrics.is_feasible, in_axes=(0, None, None))(positions, scenario, cfg)
     feasible = feasible & ok
@@ -192,9 +193,9 @@ def _frenet_plan(scenario: Scenario, cfg: PlannerConfig, mfp: MFPConfig) -> MFPP
     )
 
 
-_frenet_plan_jit = jax.jit(_frenet_plan, static_argnames=("cfg", "mfp"))
+_frenet_plan_jit = jax.jit(best_candidate, static_argnames=("cfg", "mfp"))
 _frenet_batch_jit = jax.jit(
-    jax.vmap(_frenet_plan, in_axes=(0, None, None)), static_argnames=("cfg", "mfp")
+    jax.vmap(best_candidate, in_axes=(0, None, None)), static_argnames=("cfg", "mfp")
 )
 
 
