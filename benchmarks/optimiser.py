@@ -189,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{n} starts, " + (f"fit to MFP in {f} steps" if f else "no MFP start"),
             base.replace(optimiser=dataclasses.replace(opt, starts=n, fit_steps=f)),
         )
-        for n, f in ((2, 0), (3, 0), (2, 15), (2, 30), (3, 30))
+        for n, f in ((2, 0), (3, 0), (2, 15), (2, 30))
     ]
     studies["converge"] = [
         (

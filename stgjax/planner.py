@@ -96,12 +96,10 @@ def _start(r: jax.Array, scenario: Scenario, cfg: PlannerConfig, key: jax.Array)
     r = 0's shapes.) Only attempt 0 runs the fit: a ``cond``, which
     ``lax.map`` and the attempts' ``while_loop`` skip elsewhere (under
     ``vmap`` every attempt pays for it)."""
-    r = jnp.maximum(r, 0)
     fit = cfg.optimiser.fit_steps > 0
-    params, _ = _init(
-        scenario, cfg, jax.random.fold_in(key, r), neutral=(r == 1) | ((r == 0) & fit)
-    )
-    if fit:
+    neutral = (r == 1) | ((r == 0) & fit)
+    params, _ = _init(scenario, cfg, jax.random.fold_in(key, jnp.maximum(r, 0)), neutral)
+    if fit:  # not for a warm attempt (r < 0): its weights are the warm start's
         params = jax.lax.cond(r == 0, lambda p: _fit_to_mfp(p, scenario, cfg), lambda p: p, params)
     return params, optimiser(cfg).init(params)
 
