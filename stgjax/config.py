@@ -145,8 +145,8 @@ class OptimiserConfig:
         with 0 the key's random weights), (2) the neutral plan, (3 on) the
         random weights of ``fold_in(key, r)``. Two (the default; before,
         three without the MFP start) beat MFP in more of the tuning
-        scenarios (seed 5: 83 / 93 / 90% against 83 / 80 / 77%) in about the
-        time of three (``benchmarks/RESULTS.md``, "A start from MFP's plan").
+        scenarios (seed 5: 83 / 93 / 90% against 83 / 80 / 77%) for 1.1-1.3x
+        the time of three (``benchmarks/RESULTS.md``, "A start from MFP's plan").
       fit_steps: Adam steps that fit the first start to the best MFP
         candidate (``baselines.frenet``: each step's next position from the
         candidate's state against the candidate's, ``objective.teacher_forced``)
