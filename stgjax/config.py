@@ -141,17 +141,24 @@ class OptimiserConfig:
       restarts: when no iterate is feasible, re-initialise the weights (from
         ``fold_in(key, r)``) and optimise again, at most this many times.
       starts: initialisations always optimised, the best plan kept: (1) the
-        best MFP candidate (the key's weights fitted to it, ``fit_steps``;
-        with 0 the key's random weights), (2) the neutral plan, (3 on) the
-        random weights of ``fold_in(key, r)``. Two (the default; before,
-        three without the MFP start) beat MFP in more of the tuning
-        scenarios (seed 5: 83 / 93 / 90% against 83 / 80 / 77%) for 1.1-1.3x
-        the time of three (``benchmarks/RESULTS.md``, "A start from MFP's plan").
-      fit_steps: Adam steps that fit the first start to the best MFP
-        candidate (``baselines.frenet``: each step's next position from the
-        candidate's state against the candidate's, ``objective.teacher_forced``)
-        before the objective is optimised from there; 0: no such start (no
-        MFP in the program).
+        random weights of the key (with ``fit_steps``: MFP's plan), (2) the
+        neutral plan, (3 on) the random weights of ``fold_in(key, r)``. One
+        start leaves the plan to the luck of the key (median high-density
+        U_total 125-141 over four keys on 30 SUMO scenarios of seed 7); three
+        (the default; two before) won more scenarios against MFP on the
+        tuning seeds 5 and 7 for 1.5x the steps and 1.24-1.37x the time
+        (``benchmarks/RESULTS.md``).
+      fit_steps: > 0: the first start is the best MFP candidate instead
+        (``baselines.frenet``): the key's weights with the output layer
+        zeroed, fitted in this many Adam steps so that each step's next
+        position from the candidate's state is the candidate's
+        (``objective.teacher_forced``), then optimised like any start. With
+        30 steps and two starts it beat MFP in 84-88% of the bench's seed 0
+        and 77-83% of seed 11 over three keys (three random starts: 71-76%,
+        64-70%) for 1.1-1.3x their time, but not by default: in the SUMO
+        stress runs it met a cut-in it did not yield to (one collision in 33
+        engaged events; ``benchmarks/RESULTS.md``, "A start from MFP's
+        plan"). 0 (default): no such start, no MFP in the program.
       patience, tol: early stop: an attempt ends once its best objective
         (feasible first) has fallen by less than ``tol`` (relative) over
         ``patience`` consecutive steps; ``patience >= iters`` never stops early.
@@ -161,8 +168,8 @@ class OptimiserConfig:
     learning_rate: float = 3e-3
     clip_norm: float = 10.0
     restarts: int = 2
-    starts: int = 2
-    fit_steps: int = 30
+    starts: int = 3
+    fit_steps: int = 0
     patience: int = 10
     tol: float = 1e-3
 

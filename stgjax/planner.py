@@ -9,8 +9,8 @@ best feasible iterate.
 over a batch and ``closed_loop.drive`` in receding horizon.
 
 "Online" means there is no training set: each scenario's weights start from
-the same initialisations (``_start``: the key's weights fitted to MFP's plan,
-the neutral plan, random draws) and are fitted to that scenario's own rollout.
+the same initialisations (``_start``: the key's random draws, the neutral
+plan, optionally MFP's plan) and are fitted to that scenario's own rollout.
 Replanning warm-starts from the previous weights (``replanning``).
 """
 
@@ -89,9 +89,9 @@ def _fit_to_mfp(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Any:
 
 def _start(r: jax.Array, scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> tuple[Any, Any]:
     """The weights and Adam state attempt ``r`` starts from (``plan_scenario``),
-    all from the weights of ``fold_in(key, r)``: r = 0 MFP's plan (the
-    output layer zeroed, then fitted to it, ``_fit_to_mfp``), or with
-    ``fit_steps = 0`` those random weights; r = 1 the neutral plan
+    all from the weights of ``fold_in(key, r)``: r = 0 those random weights,
+    or with ``fit_steps > 0`` MFP's plan (the output layer zeroed, then
+    fitted to it, ``_fit_to_mfp``); r = 1 the neutral plan
     (``_neutral``); r >= 2 the random weights. (r < 0, a warm attempt, takes
     r = 0's shapes.) Only attempt 0 runs the fit: a ``cond``, which
     ``lax.map`` and the attempts' ``while_loop`` skip elsewhere (under
@@ -247,8 +247,8 @@ def plan_scenario(
     Optimises from ``starts`` initialisations, and while no iterate is
     feasible from more, up to ``1 + restarts`` in all, keeping the best plan
     (feasible first, then the lower objective). Attempt 0 starts from the
-    best MFP candidate (the network fitted to it; ``fit_steps = 0``: the
-    random weights of ``fold_in(key, 0)``), attempt 1 from the neutral plan
+    random weights of ``fold_in(key, 0)`` (with ``fit_steps``: from the best
+    MFP candidate, the network fitted to it), attempt 1 from the neutral plan
     (``_neutral``: the middle of every window, lane- and speed-keeping), the
     others from the random weights of ``fold_in(key, r)`` (``_start``).
 

@@ -121,7 +121,7 @@ def test_early_stop_ends_a_converged_attempt():
 
 
 def test_the_starts_keep_the_best_of_the_random_the_neutral_and_a_second_random_plan():
-    # without the MFP start (SMALL: fit_steps = 0) attempt 0 is the key's draw
+    # without the MFP start (fit_steps = 0, the default) attempt 0 is the key's draw
     sc = SCENARIOS[1]
     two = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, starts=2, restarts=0))
     one = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, restarts=0))
@@ -146,7 +146,7 @@ def test_the_starts_keep_the_best_of_the_random_the_neutral_and_a_second_random_
     assert int(got.steps) == int(best.steps) + int(third.steps)
 
 
-# the default's two starts (MFP's plan and the neutral plan), with a short fit
+# two starts, MFP's plan and the neutral plan (fit_steps), with a short fit
 FIT = SMALL.replace(
     optimiser=dataclasses.replace(SMALL.optimiser, starts=2, restarts=0, fit_steps=10)
 )
@@ -170,7 +170,8 @@ def test_the_first_start_is_the_network_fitted_to_the_best_mfp_candidate():
         planner._init(sc, FIT, jax.random.fold_in(jax.random.key(3), 0))[0], True
     )
     before, after = _distance(unfitted, shifted, target), _distance(fitted, shifted, target)
-    assert before > 0.5 and after < 0.5 * before, (before, after)
+    # measured: 3.8 m before, 0.27 m after 10 steps
+    assert before > 0.5 and after < 0.2 * before, (before, after)
     # no fit: attempt 0 is the key's random draw, as without the MFP start
     draw, _ = planner._start(jnp.int32(0), sc, SMALL, jax.random.key(3))
     want, _ = planner._init(sc, SMALL, jax.random.fold_in(jax.random.key(3), 0))
@@ -178,7 +179,7 @@ def test_the_first_start_is_the_network_fitted_to_the_best_mfp_candidate():
         np.testing.assert_array_equal(a, b)
 
 
-def test_the_default_starts_keep_the_better_of_the_mfp_start_and_the_neutral_plan():
+def test_the_starts_keep_the_better_of_the_mfp_start_and_the_neutral_plan():
     sc = SCENARIOS[2]
     key = jax.random.key(0)
     got = stgjax.plan(sc, FIT, key)
