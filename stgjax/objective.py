@@ -102,7 +102,7 @@ def rollout_sown(
     reach_s = potentials.reach(scenario)
 
     def step(state, xs):
-        act, spd, val, act_next, val_next, probe = xs
+        act_next, val_next, probe = xs[3:]
         y, attention, s_dot_max, sown = _decide(net, params, state, xs[:5], scenario, cfg, probe)
         vel = (y - state[:2]) / cfg.dt
         acc = (vel - state[2:4]) / cfg.dt
@@ -153,7 +153,9 @@ def _decide(net, params, state, xs, scenario, cfg, probe=None):
     return y, attention, s_dot_max, sown
 
 
-def teacher_forced(params: Any, scenario: Scenario, cfg: PlannerConfig, positions: jax.Array):
+def teacher_forced(
+    params: Any, scenario: Scenario, cfg: PlannerConfig, positions: jax.Array
+) -> jax.Array:
     """(N, 2) [m]: the network's next (s, d) from every state of the reference
     trajectory ``positions`` (N+1, 2) (teacher forcing: the steps are
     independent, one vmapped network call instead of ``rollout``'s scan).
