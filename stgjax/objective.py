@@ -112,14 +112,7 @@ def rollout_sown(
         jerk = (acc - state[4:]) / cfg.dt
         return jnp.concatenate([y, vel, acc]), (y, u_o, u_v, jerk, attention, sown)
 
-    xs = (
-        scenario.actors[:-1],
-        scenario.actor_speed[:-1],
-        scenario.actor_valid[:-1],
-        scenario.actors[1:],
-        scenario.actor_valid[1:],
-        probes,
-    )
+    xs = (*_step_inputs(scenario), probes)
     state0 = jnp.concatenate([scenario.ego, scenario.ego_accel])
     _, (ys, u_o, u_v, jerk, attention, sown) = jax.lax.scan(step, state0, xs)
     positions = jnp.concatenate([scenario.ego[None, :2], ys])
@@ -128,6 +121,19 @@ def rollout_sown(
     off_path = jnp.where(scenario.task == FSPS, jnp.sum(ys[:, 1] ** 2), 0.0)
     loss = u_total + cfg.comfort * jnp.sum(jerk**2) + cfg.path_weight * off_path
     return Rollout(positions, u_o, u_v, jerk, attention, u_total, loss), sown
+
+
+def _step_inputs(scenario: Scenario) -> tuple[jax.Array, ...]:
+    """What each step k = 0..N-1 reads of the actors, stacked over k: centres
+    (N, A, 2), speeds (N, A) and validity (N, A) at k, centres and validity
+    at k + 1 (``_decide``'s ``xs``)."""
+    return (
+        scenario.actors[:-1],
+        scenario.actor_speed[:-1],
+        scenario.actor_valid[:-1],
+        scenario.actors[1:],
+        scenario.actor_valid[1:],
+    )
 
 
 def _decide(net, params, state, xs, scenario, cfg, probe=None):
@@ -164,14 +170,8 @@ def teacher_forced(
     vel = jnp.concatenate([scenario.ego[None, 2:4], jnp.diff(positions, axis=0) / cfg.dt])
     acc = jnp.concatenate([scenario.ego_accel[None], jnp.diff(vel, axis=0) / cfg.dt])
     states = jnp.concatenate([positions, vel, acc], axis=-1)[:-1]
-    xs = (
-        scenario.actors[:-1],
-        scenario.actor_speed[:-1],
-        scenario.actor_valid[:-1],
-        scenario.actors[1:],
-        scenario.actor_valid[1:],
-    )
     net = STGNet(cfg.model)
+    xs = _step_inputs(scenario)
     decide = lambda state, x: _decide(net, params, state, x, scenario, cfg)[0]  # noqa: E731
     return jax.vmap(decide)(states, xs)
 
