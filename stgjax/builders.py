@@ -246,10 +246,14 @@ def index(batch: Scenario, i: int) -> Scenario:
 
 @functools.lru_cache(maxsize=8)
 def _predict_jit(predictor, horizon: int, dt: float):
-    """A predictor and ``predict.speeds``, jitted for fixed shapes."""
+    """A predictor, the lateral shift and ``predict.speeds``, jitted for fixed shapes."""
 
-    def go(sd, speed, accel):
+    def go(sd, speed, accel, lateral_speed, lateral_hold):
         pred = predictor(sd, speed, accel, horizon, dt)
+        if pred.shape != (horizon + 1, sd.shape[0], 2):
+            return pred, pred[..., 0]  # the caller names the wrong shape
+        shift = predict.lateral_shift(lateral_speed, horizon, dt, lateral_hold)
+        pred = pred.at[..., 1].add(shift)
         return pred, predict.speeds(pred, dt)
 
     return jax.jit(go)
@@ -264,6 +268,8 @@ def scene_at(
     accel: Any,
     size: Any,
     predictor: predict.Predictor = predict.constant_velocity,
+    lateral_speed: Any = None,
+    lateral_hold: float = 0.0,
 ) -> Scenario:
     """The planner's scene from a world's state now (for a live simulator).
 
@@ -271,12 +277,14 @@ def scene_at(
     ``actors``' N); puts the ego at ``ego`` (4,) (s, d, v_s, v_d) [m, m/s]
     with ``ego_accel`` (2,) [m/s^2], and the ``template.max_actors`` actors
     nearest the ego along s (the others are dropped), predicted over the
-    horizon by ``predictor`` (``predict``). A slightly negative ego speed
-    (a stopped plan's float round-off) is clamped to 0.
+    horizon by ``predictor`` (``predict``), their lateral speeds held for
+    ``lateral_hold`` seconds (``predict.lateral_shift``). A slightly negative
+    ego speed (a stopped plan's float round-off) is clamped to 0.
 
     Args:
       sd: (n, 2) actors' centres (s, d) [m]; speed: (n,) and accel: (n,)
-        along the path [m/s, m/s^2]; size: (n, 2) (length, width) [m].
+        along the path [m/s, m/s^2]; size: (n, 2) (length, width) [m];
+      lateral_speed: (n,) d_dot [m/s] (None: 0); lateral_hold: [s] >= 0.
 
     Raises:
       ValueError: an input of the wrong shape or not finite (named), or a
@@ -290,9 +298,13 @@ def scene_at(
         raise ValueError(f"sd has shape {sd.shape}, expected (n, 2) actor centres (s, d)")
     n_all = sd.shape[0]
     speed, accel = _array("speed", speed, (n_all,)), _array("accel", accel, (n_all,))
+    lateral = np.zeros(n_all) if lateral_speed is None else lateral_speed
+    lateral = _array("lateral_speed", lateral, (n_all,))
+    lateral_hold = predict.check_lateral_hold(lateral_hold)
     if size.shape != (n_all, 2):
         raise ValueError(f"size has shape {size.shape}, expected ({n_all}, 2) (length, width)")
-    for name, x in (("ego", ego), ("ego_accel", ego_accel), ("sd", sd), ("speed", speed)):
+    named = (("ego", ego), ("ego_accel", ego_accel), ("sd", sd), ("speed", speed))
+    for name, x in (*named, ("lateral_speed", lateral)):
         if not np.all(np.isfinite(x)):
             raise ValueError(f"{name} is not finite: {x}")
     a, n = template.max_actors, template.horizon
@@ -302,7 +314,11 @@ def scene_at(
     pad = lambda x: np.concatenate([x[keep], np.zeros((a - m,) + x.shape[1:])])  # noqa: E731
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     pred, pred_speed = _predict_jit(predictor, n, dt)(
-        f32(pad(sd)), f32(pad(speed)), f32(np.nan_to_num(pad(accel)))
+        f32(pad(sd)),
+        f32(pad(speed)),
+        f32(np.nan_to_num(pad(accel))),
+        f32(pad(lateral)),
+        f32(lateral_hold),
     )
     if pred.shape != (n + 1, a, 2):
         name = getattr(predictor, "__name__", "predictor")

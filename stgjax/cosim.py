@@ -6,7 +6,8 @@ to the scenario's start, takes the ego out of SUMO's hands and drives it with
 the controller of ``stgjax.control`` in a ``sumo_world.SumoWorld``: every
 step it reads the actors around the ego (a context subscription), converts
 them to the scenario's Frenet frame, predicts their motion over the horizon
-(``DEFAULT_PREDICTOR``: the acceleration of the last 0.5 s held for 2 s);
+(``DEFAULT_PREDICTOR``: the acceleration of the last 0.5 s held for 2 s,
+and the lateral speed of the last 0.5 s for ``predict.LATERAL_HOLD``);
 the controller replans every ``execute`` steps (warm STG replans, a plan
 from scratch when a warm one is infeasible) and brakes with its fail-safe
 when no plan is feasible or the ego is critically close to its lead
@@ -111,6 +112,7 @@ def run(
     key: jax.Array | None = None,
     *,
     predictor: Predictor = DEFAULT_PREDICTOR,
+    lateral_hold: float = predict.LATERAL_HOLD,
     events: tuple[Event, ...] = (),
 ) -> Run:
     """Drives ``scenario``'s ego in closed loop in SUMO (see the module docstring).
@@ -125,7 +127,9 @@ def run(
       predictor: ``predict.Predictor``, ``(sd (n, 2), speed (n,), accel (n,),
         horizon, dt) -> (N+1, n, 2)``; by default the measured acceleration held
         for 2 s (``predict.held_acceleration``). The acceleration is measured
-        as the change of speed over the last ``sumo_world.ACCEL_WINDOW`` steps.
+        as the change of speed over the last ``runs.ACCEL_WINDOW`` steps.
+      lateral_hold: how long an actor keeps its lateral speed (its change of d
+        over the same steps) in the prediction [s]; 0: actors keep their d.
       events: scripted actor events (``Event``).
 
     Raises:
@@ -143,6 +147,7 @@ def run(
         raise ValueError(f"planner={planner_name!r}: use 'STG', 'MFP', 'SL2015' or a function")
     if not all(isinstance(e, Event) for e in events):
         raise ValueError("events must be a tuple of stgjax.cosim.Event")
+    predict.check_lateral_hold(lateral_hold)
     checks.check_inputs(scenario, cfg, batched=False)
     meta = _origin(scenario)
     if cc.execute > cfg.horizon:
@@ -179,7 +184,7 @@ def run(
                     f"ego_id={ego_id!r} is not in the simulation at t0={meta['t0']} s: the "
                     "scenario's meta does not match its SUMO run"
                 )
-            world = SumoWorld(ego_id, scenario, cfg, predictor, events, cc.around)
+            world = SumoWorld(ego_id, scenario, cfg, predictor, events, cc.around, lateral_hold)
             if controller is None:
                 world.drive_itself(steps)
                 trace = None

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stgjax import atomic
+from stgjax import atomic, predict
 from stgjax.cosim_report import (
     BOX_METRICS,
     PLANNERS,
@@ -80,6 +80,7 @@ class Job:
     stress: str | None = None  # a ``STRESS`` event, or None
     safety_margin: float = 0.0  # PlannerConfig.safety_margin [m] of every planner
     heading_max: float = 0.0  # PlannerConfig.heading_max [rad] of every planner (0: none)
+    lateral_hold: float = predict.LATERAL_HOLD  # s, the actors' lateral speed held (cosim.run)
 
     @property
     def name(self) -> str:
@@ -112,7 +113,10 @@ def _one(job: Job, out: str, keep_trajectory: bool) -> dict:
         scenario = stgjax.index(batch, job.index)
         cc = cosim.CosimConfig(job.duration, job.execute, job.replan_iters)
         cfg = loop_config(job.safety_margin, job.heading_max)
-        r = cosim.run(scenario, job.planner, cfg, cc, events=stress_event(job.stress))
+        r = cosim.run(
+            scenario, job.planner, cfg, cc, lateral_hold=job.lateral_hold,
+            events=stress_event(job.stress),
+        )  # fmt: skip
         result = dict(dataclasses.asdict(job), **runs.score(r, scenario), ended=r.ended)
         result["events"] = list(r.events)
         result["replan_ms_median"] = float(np.median(r.replan_ms)) if r.replan_ms.size else None
@@ -165,7 +169,7 @@ def _jobs(args: argparse.Namespace, densities: list[str]) -> list[Job]:
     kinds = STRESS if args.stress else (None,)
     return [
         Job(d, i, p, args.seed, args.pool, args.duration, args.execute, args.replan_iters,
-            args.cache, kind, args.safety_margin, args.heading_max)
+            args.cache, kind, args.safety_margin, args.heading_max, args.lateral_hold)
         for d in densities for i in picked[d] for kind in kinds for p in PLANNERS
     ]  # fmt: skip
 
@@ -258,8 +262,9 @@ def benchmark(args: argparse.Namespace) -> dict:
         f"{args.safety_margin:g} m and heading bound {args.heading_max:g} rad; "
         f"{args.workers} worker processes; wall "
         f"{wall:.0f} s. Medians per run; collisions are counted over the runs. Actors "
-        "are predicted with their acceleration over the last 0.5 s held for 2 s; \"inside a lead's "
-        "safe distance\" is stgjax.safety's RSS distance."
+        "are predicted with their acceleration over the last 0.5 s held for 2 s and their "
+        f"lateral speed over it held for {args.lateral_hold:g} s; \"inside a lead's safe "
+        "distance\" is stgjax.safety's RSS distance."
     )
     if args.stress:
         header += (
@@ -284,7 +289,7 @@ def benchmark(args: argparse.Namespace) -> dict:
 
 def add_loop_arguments(ap: argparse.ArgumentParser, duration: float, out: str) -> None:
     """The closed-loop benchmarks' shared flags: duration, execute, replan
-    iterations, workers, out, safety margin, heading bound."""
+    iterations, workers, out, safety margin, heading bound, lateral hold."""
     ap.add_argument("--duration", type=float, default=duration, help="simulated seconds per run")
     ap.add_argument("--execute", type=int, default=5, help="plan steps executed per replan")
     ap.add_argument("--replan-iters", type=int, default=5, help="warm STG optimiser steps")
@@ -304,6 +309,12 @@ def add_loop_arguments(ap: argparse.ArgumentParser, duration: float, out: str) -
         help="PlannerConfig.heading_max of every planner [rad]: |d_dot| <= s_dot tan(it) "
         "(0: no bound)",
     )
+    ap.add_argument(
+        "--lateral-hold",
+        type=float,
+        default=predict.LATERAL_HOLD,
+        help="how long the prediction holds an actor's lateral speed [s] (0: actors keep their d)",
+    )
 
 
 def check_loop_arguments(ap: argparse.ArgumentParser, args, counts: tuple[str, ...]) -> None:
@@ -319,6 +330,8 @@ def check_loop_arguments(ap: argparse.ArgumentParser, args, counts: tuple[str, .
         ap.error("--safety-margin must be a finite number of metres >= 0")
     if not 0 <= args.heading_max < np.pi / 2:
         ap.error("--heading-max must be in [0, pi/2) rad (0: no bound)")
+    if not (np.isfinite(args.lateral_hold) and args.lateral_hold >= 0):
+        ap.error("--lateral-hold must be a finite number of seconds >= 0 (0: actors keep their d)")
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:

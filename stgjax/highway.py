@@ -96,8 +96,10 @@ class HighwayWorld(runs.LiveWorld):
         cfg: PlannerConfig,
         predictor: predict.Predictor = DEFAULT_PREDICTOR,
         drives_itself: bool = False,
+        lateral_hold: float = predict.LATERAL_HOLD,
     ):
         self.env, self.road, self.cfg, self.predictor = env, env.road, cfg, predictor
+        self.lateral_hold = lateral_hold
         self.y0 = _y_middle(env)
         self.template = template(env, cfg)
         if drives_itself:
@@ -182,16 +184,21 @@ def run(
     replan_iters: int = 5,
     key: jax.Array | int | None = None,
     predictor: predict.Predictor = DEFAULT_PREDICTOR,
+    lateral_hold: float = predict.LATERAL_HOLD,
 ) -> tuple[runs.Run, Scenario]:
     """Drives highway-env's ego for ``duration`` s (see the module docstring).
 
     Returns:
       (the ``runs.Run``, the road's scene template, what ``runs.score`` needs).
 
+    ``predictor`` and ``lateral_hold`` predict the actors (``cosim.run``).
+
     Raises:
-      ValueError: an unknown density or planner, or a run shorter than a step.
+      ValueError: an unknown density or planner, a run shorter than a step,
+        or a negative ``lateral_hold``.
     """
     cfg = PlannerConfig() if cfg is None else cfg
+    predict.check_lateral_hold(lateral_hold)
     steps = int(round(duration / cfg.dt))
     if steps < 1:
         raise ValueError(f"duration={duration} s is shorter than one step of {cfg.dt} s")
@@ -199,10 +206,10 @@ def run(
         raise ValueError(f"planner={planner!r}: use 'STG', 'MFP', 'IDM' or a function")
     env = make_env(density, seed)
     if planner == "IDM":
-        world = HighwayWorld(env, cfg, predictor, drives_itself=True)
+        world = HighwayWorld(env, cfg, predictor, drives_itself=True, lateral_hold=lateral_hold)
         world.drive_itself(steps)
         return runs.pack("IDM", cfg.dt, world, None), world.template
     controller = control.Controller(planner, cfg, execute, replan_iters)
-    world = HighwayWorld(env, cfg, predictor)
+    world = HighwayWorld(env, cfg, predictor, lateral_hold=lateral_hold)
     trace = control.run(world, controller, world.observed_ego(), np.zeros(2), steps, key)
     return runs.pack(controller.name, cfg.dt, world, trace), world.template

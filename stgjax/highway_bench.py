@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stgjax import atomic
+from stgjax import atomic, predict
 from stgjax.cosim_bench import (
     add_loop_arguments,
     check_loop_arguments,
@@ -46,6 +46,7 @@ class Job:
     replan_iters: int
     safety_margin: float = 0.0  # PlannerConfig.safety_margin [m] of STG and MFP
     heading_max: float = 0.0  # PlannerConfig.heading_max [rad] of STG and MFP (0: none)
+    lateral_hold: float = predict.LATERAL_HOLD  # s, the actors' lateral speed held (highway.run)
 
     @property
     def name(self) -> str:
@@ -62,7 +63,7 @@ def _one(job: Job, out: str, keep_trajectory: bool = False) -> dict:
         cfg = loop_config(job.safety_margin, job.heading_max)
         r, scene = highway.run(
             job.density, job.seed, job.planner, cfg, duration=job.duration,
-            execute=job.execute, replan_iters=job.replan_iters,
+            execute=job.execute, replan_iters=job.replan_iters, lateral_hold=job.lateral_hold,
         )  # fmt: skip
         result = dict(dataclasses.asdict(job), **runs.score(r, scene), ended=r.ended)
         result["index"] = job.seed
@@ -85,7 +86,7 @@ def benchmark(args: argparse.Namespace) -> dict:
     jobs = [
         Job(
             d, s, p, args.duration, args.execute, args.replan_iters, args.safety_margin,
-            args.heading_max,
+            args.heading_max, args.lateral_hold,
         )
         for d in densities for s in range(args.seeds) for p in highway.PLANNERS
     ]  # fmt: skip
@@ -100,7 +101,8 @@ def benchmark(args: argparse.Namespace) -> dict:
         "highway-env's own IDM/MOBIL ego; "
         f"{args.workers} worker processes; wall {wall:.0f} s. Medians per run; collisions are "
         "counted over the runs (simulator: highway-env's crash). Actors are predicted with "
-        "their acceleration over the last 0.5 s held for 2 s."
+        "their acceleration over the last 0.5 s held for 2 s and their lateral speed over it "
+        f"held for {args.lateral_hold:g} s."
     )
     text = markdown(summary, header, planners=highway.PLANNERS)
     atomic.write_text(out / "highway.md", text)

@@ -18,7 +18,11 @@ functions of arrays (jit-able, vmap-able); ``horizon`` and ``dt`` are static.
 ``futures`` stacks several into (F, horizon + 1, n, 2), a small set of futures
 to check a plan against in one ``vmap``.
 
-Not for: lateral motion (every predictor keeps the actor's d).
+Lateral motion is one rule for every predictor (``lateral_shift``): an actor
+keeps its measured lateral speed for ``hold`` seconds (``LATERAL_HOLD`` in
+closed loop), then its d; ``builders.scene_at`` adds it to the predictor's
+output. A car that has started a lane change into the ego's path is then in
+it within the horizon, not only once its body overlaps the ego's.
 """
 
 from __future__ import annotations
@@ -27,8 +31,12 @@ from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Predictor = Callable[[jax.Array, jax.Array, jax.Array, int, float], jax.Array]
+# s, how long the closed loop holds an actor's measured lateral speed (about a
+# lane change's length in SUMO: 1 m/s for a 3.2 m lane; tuned on seed 5, README)
+LATERAL_HOLD = 2.0
 
 
 def _times(horizon: int, dt: float) -> jax.Array:
@@ -97,6 +105,21 @@ def braking(a_brake: float = 8.0) -> Predictor:
 
     predict.__name__ = f"braking_{a_brake:g}"
     return predict
+
+
+def check_lateral_hold(hold: float) -> float:
+    """``hold`` as a float; a ValueError naming it unless it is finite and >= 0."""
+    if not (np.isfinite(hold) and hold >= 0):
+        raise ValueError(f"lateral_hold={hold} must be >= 0 s (0: actors keep their d)")
+    return float(hold)
+
+
+def lateral_shift(lateral_speed: jax.Array, horizon: int, dt: float, hold: float) -> jax.Array:
+    """(horizon + 1, n) each actor's predicted change of d [m]: its lateral
+    speed ``lateral_speed`` (n,) [m/s] held for ``hold`` [s] (0: none), then
+    its d kept; row 0 = 0."""
+    t = jnp.minimum(_times(horizon, dt), jnp.maximum(hold, 0.0))
+    return t * jnp.asarray(lateral_speed, jnp.float32)[None]
 
 
 def futures(

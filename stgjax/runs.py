@@ -37,22 +37,36 @@ class Observation:
     size: np.ndarray  # (n, 2) [m]
 
 
+def _rate(seen: list[Observation], obs: Observation, dt: float, value, fallback) -> np.ndarray:
+    """(n,) the change of ``value(o)`` (n,) per actor over the last
+    ``ACCEL_WINDOW`` steps [per s]; ``fallback`` (n,) for an actor seen for
+    less long."""
+    if len(seen) <= ACCEL_WINDOW:
+        return np.asarray(fallback, np.float64)
+    earlier = seen[-1 - ACCEL_WINDOW]
+    then = dict(zip(earlier.ids, value(earlier), strict=True))
+    now = value(obs)
+    return np.asarray(
+        [
+            (now[i] - then[a]) / (ACCEL_WINDOW * dt) if a in then else fallback[i]
+            for i, a in enumerate(obs.ids)
+        ],
+        np.float64,
+    )
+
+
 def measured_accel(seen: list[Observation], obs: Observation, dt: float) -> np.ndarray:
     """(n,) each actor's change of speed over the last ``ACCEL_WINDOW`` steps
     [m/s^2]; the world's own value (``obs.accel``) for an actor seen for
     less long. (SUMO's per-step acceleration carries its drivers' dawdling:
     -3 m/s^2 spikes of cars that keep their speed.)"""
-    if len(seen) <= ACCEL_WINDOW:
-        return obs.accel
-    earlier = seen[-1 - ACCEL_WINDOW]
-    then = dict(zip(earlier.ids, earlier.along, strict=True))
-    return np.asarray(
-        [
-            (obs.along[i] - then[a]) / (ACCEL_WINDOW * dt) if a in then else obs.accel[i]
-            for i, a in enumerate(obs.ids)
-        ],
-        np.float64,
-    )
+    return _rate(seen, obs, dt, lambda o: o.along, obs.accel)
+
+
+def measured_lateral(seen: list[Observation], obs: Observation, dt: float) -> np.ndarray:
+    """(n,) each actor's lateral speed, its change of d over the last
+    ``ACCEL_WINDOW`` steps [m/s]; 0 for an actor seen for less long."""
+    return _rate(seen, obs, dt, lambda o: o.sd[:, 1], np.zeros(len(obs.ids)))
 
 
 def lead_gaps(ego_sd, ego_size, sd, size) -> tuple[np.ndarray, np.ndarray]:
@@ -94,12 +108,14 @@ class LiveWorld(abc.ABC):
     flag, whether the ego met a real conflict (``conflict``), scripted events,
     why the run ended), and the scene from its last observation (``scene``).
 
-    A subclass sets ``template`` (the road's ``Scenario``), ``predictor`` and
-    ``cfg``, and implements ``ended_at(ego) -> bool`` and ``advance``.
+    A subclass sets ``template`` (the road's ``Scenario``), ``predictor``,
+    ``lateral_hold`` (``builders.scene_at``) and ``cfg``, and implements
+    ``ended_at(ego) -> bool`` and ``advance``.
     """
 
     template: Scenario
     predictor: Any
+    lateral_hold: float
     cfg: PlannerConfig
 
     def __init__(self, first: Observation):
@@ -139,17 +155,18 @@ class LiveWorld(abc.ABC):
 
     def scene(self, ego: np.ndarray, ego_accel: np.ndarray) -> Scenario | None:
         """``control.World.scene``: the actors of the last observation (their
-        acceleration measured over ``ACCEL_WINDOW``), predicted; None once
-        ``ended_at(ego)``."""
+        acceleration and lateral speed measured over ``ACCEL_WINDOW``),
+        predicted; None once ``ended_at(ego)``."""
         from stgjax import builders
 
         if self.ended_at(ego):
             return None
-        o = self.observations[-1]
-        accel = measured_accel(self.observations, o, self.cfg.dt)
+        seen, o, dt = self.observations, self.observations[-1], self.cfg.dt
         return builders.scene_at(
-            self.template, ego, ego_accel, o.sd, o.along, accel, o.size, self.predictor
-        )
+            self.template, ego, ego_accel, o.sd, o.along, measured_accel(seen, o, dt), o.size,
+            self.predictor, lateral_speed=measured_lateral(seen, o, dt),
+            lateral_hold=self.lateral_hold,
+        )  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)

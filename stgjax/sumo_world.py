@@ -225,6 +225,7 @@ class SumoWorld(runs.LiveWorld):
         predictor: predict.Predictor,
         events: tuple[Event, ...],
         around: float,
+        lateral_hold: float = predict.LATERAL_HOLD,
     ):
         """Subscribes to the ego and to the vehicles within ``around`` [m] of it."""
         import libsumo
@@ -235,6 +236,7 @@ class SumoWorld(runs.LiveWorld):
         libsumo.vehicle.subscribeContext(ego_id, c.CMD_GET_VEHICLE_VARIABLE, around, variables)
         libsumo.vehicle.subscribe(ego_id, variables)
         self.ego_id, self.scenario, self.cfg, self.predictor = ego_id, scenario, cfg, predictor
+        self.lateral_hold = lateral_hold
         self.template = scenario
         path = scenario.reference_path
         self.path = path

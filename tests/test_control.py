@@ -9,7 +9,7 @@ import pytest
 from conftest import SMALL, T
 
 import stgjax
-from stgjax import builders, control, predict
+from stgjax import builders, control, predict, runs
 
 DT, N = 0.1, SMALL.horizon
 LENGTH = 4.5  # make_scenario's default car length [m]
@@ -161,3 +161,79 @@ def test_scene_at_keeps_the_nearest_actors_and_names_bad_input():
     np.testing.assert_allclose(
         float(braking.actors[-1, 0, 0] - braking.actors[0, 0, 0]), 6.25, atol=1e-4
     )
+
+
+def test_scene_at_holds_the_lateral_speed_and_names_bad_input():
+    template = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0])
+    sd, size = np.array([[10.0, -3.2], [-20.0, 3.2]]), np.tile([4.5, 1.8], (2, 1))  # nearest first
+    speed, accel, lateral = np.array([15.0, 18.0]), np.zeros(2), np.array([1.0, -0.5])
+    ego = [0.0, 0.0, 20.0, 0.0]
+    sc = builders.scene_at(
+        template, ego, [0, 0], sd, speed, accel, size, lateral_speed=lateral, lateral_hold=2.0
+    )
+    # by hand: d(t) = d0 + v_lat min(t, 2 s); s at constant velocity as without it
+    t = np.minimum(np.arange(N + 1) * DT, 2.0)[:, None]
+    np.testing.assert_allclose(np.asarray(sc.actors[:, :2, 1]), sd[:, 1] + t * lateral, atol=1e-5)
+    flat = builders.scene_at(template, ego, [0, 0], sd, speed, accel, size)
+    np.testing.assert_allclose(np.asarray(sc.actors[..., 0]), np.asarray(flat.actors[..., 0]))
+    np.testing.assert_allclose(np.asarray(sc.actor_speed), np.asarray(flat.actor_speed))
+    none = builders.scene_at(
+        template, ego, [0, 0], sd, speed, accel, size, lateral_speed=lateral, lateral_hold=0.0
+    )
+    np.testing.assert_array_equal(np.asarray(none.actors), np.asarray(flat.actors))
+    with pytest.raises(ValueError, match="lateral_speed has shape"):
+        builders.scene_at(template, ego, [0, 0], sd, speed, accel, size, lateral_speed=[1.0])
+    with pytest.raises(ValueError, match="lateral_hold=-1"):
+        builders.scene_at(template, ego, [0, 0], sd, speed, accel, size, lateral_hold=-1.0)
+
+
+def test_the_lateral_speed_is_the_change_of_d_over_the_window():
+    def obs(k, ids, d):
+        n = len(ids)
+        sd = np.stack([np.full(n, 10.0 * k), d], -1)
+        z = np.zeros(n)
+        return runs.Observation(np.zeros(2), 0.0, ids, sd, z, z, np.tile([4.5, 1.8], (n, 1)))
+
+    w = runs.ACCEL_WINDOW
+    # "a" moves 0.08 m a step toward d = 0 (0.8 m/s); "b" appears at the last step
+    seen = [obs(k, ["a"], np.array([-3.2 + 0.08 * k])) for k in range(w + 1)]
+    now = obs(w + 1, ["a", "b"], np.array([-3.2 + 0.08 * (w + 1), 3.2]))
+    seen.append(now)
+    np.testing.assert_allclose(runs.measured_lateral(seen, now, 0.1), [0.8, 0.0], atol=1e-9)
+    # too short a history: no lateral speed yet
+    np.testing.assert_array_equal(runs.measured_lateral(seen[:w], seen[w - 1], 0.1), [0.0])
+
+
+def test_a_car_moving_into_the_lane_is_a_lead_within_the_horizon():
+    """A car one lane over (3.2 m), 10 m ahead, moving toward the ego at 1 m/s.
+    By hand: it is a lead once |dd| < (1.8 + 1.8) / 2 + 0.6 = 2.4 m, after
+    0.8 s: from step 9 on (at step 8, |dd| = 2.4 exactly, it is not)."""
+    from stgjax import behavior, metrics
+
+    template = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0])
+    sd, size = np.array([[14.5, -3.2]]), np.array([[4.5, 1.8]])
+    ego = [0.0, 0.0, 20.0, 0.0]
+
+    def scene(hold):
+        return builders.scene_at(
+            template, ego, [0, 0], sd, [15.0], [0.0], size, lateral_speed=[1.0], lateral_hold=hold
+        )
+
+    def first_lead(sc):
+        for k in range(N + 1):
+            ego_k = np.array([20.0 * k * DT, 0.0])
+            s_lead, *_ = behavior.lead_and_rear(
+                ego_k, sc.ego_size, sc.actors[k], sc.actor_speed[k], sc.actor_valid[k],
+                sc.actor_size,
+            )  # fmt: skip
+            if float(s_lead) < behavior.NO_ACTOR_GAP:
+                return k
+        return None
+
+    moving, kept = scene(2.0), scene(0.0)
+    assert first_lead(moving) == 9
+    assert first_lead(kept) is None
+    # keeping 20 m/s behind it breaks the safe distance only where it is predicted to cut in
+    plan = jax.numpy.asarray(_keep_speed(moving), jax.numpy.float32)
+    assert not bool(metrics.is_feasible(plan, moving, SMALL))
+    assert bool(metrics.is_feasible(plan, kept, SMALL))
