@@ -34,8 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 
 Predictor = Callable[[jax.Array, jax.Array, jax.Array, int, float], jax.Array]
-# s, how long the closed loop holds an actor's measured lateral speed (about a
-# lane change's length in SUMO: 1 m/s for a 3.2 m lane; tuned on seed 5, README)
+# s, how long the closed loop holds an actor's measured lateral speed: about a
+# lane change in SUMO (3.2 m lanes at 1 m/s); 2 s against 0 on seed 5's stress
+# runs (README, "Stress")
 LATERAL_HOLD = 2.0
 
 

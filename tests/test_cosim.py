@@ -84,6 +84,8 @@ def test_bad_input_is_named(tmp_path, batch):
     one = stgjax.index(batch, 0)
     with pytest.raises(ValueError, match="planner"):
         cosim.run(one, "PID", CFG, SHORT)
+    with pytest.raises(ValueError, match="lateral_hold=nan"):
+        cosim.run(one, "MFP", CFG, SHORT, lateral_hold=float("nan"))
     with pytest.raises(ValueError, match="CosimConfig.execute"):
         cosim.CosimConfig(execute=0)
     short_net = networks.highway(tmp_path, length=100.0)

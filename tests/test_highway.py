@@ -95,6 +95,8 @@ def test_bad_arguments_are_named():
         highway.run("low", 0, "SL2015", SMALL)
     with pytest.raises(ValueError, match="shorter than one step"):
         highway.run("low", 0, "MFP", SMALL, duration=0.01)
+    with pytest.raises(ValueError, match="lateral_hold=-1"):
+        highway.run("low", 0, "MFP", SMALL, lateral_hold=-1.0)
 
 
 def test_bench_arguments_are_named(capsys):

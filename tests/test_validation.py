@@ -11,7 +11,7 @@ import pytest
 from conftest import constant_speed_actors
 
 import stgjax
-from stgjax import bench, checks
+from stgjax import bench, checks, predict
 from stgjax.scenarios import __main__ as scenarios_cli
 
 ACTORS, SPEED = constant_speed_actors([30.0, -20.0], [0.0, 3.2], [15.0, 20.0])
@@ -283,11 +283,13 @@ def test_closed_loop_bench_arguments_are_named(tmp_path, capsys):
     args = cosim_bench.parse(base)
     assert args.safety_margin == cosim_bench.CLOSED_LOOP_MARGIN == 1.0
     assert args.heading_max == cosim_bench.CLOSED_LOOP_HEADING == 0.15
+    assert args.lateral_hold == predict.LATERAL_HOLD == 2.0
     for extra, match in (
         (["--duration", "inf"], "--duration"),
         (["--densities", ","], "at least"),
         (["--safety-margin", "-1"], "--safety-margin must be a finite number"),
         (["--heading-max", "2"], "--heading-max must be in"),
+        (["--lateral-hold", "-1"], "--lateral-hold must be a finite number"),
     ):
         with pytest.raises(SystemExit) as exit_:
             cosim_bench.parse(["--out", str(tmp_path), "--cache", str(tmp_path), *extra])
