@@ -47,6 +47,19 @@ MODELS = (
 )
 
 
+# coarser grids than MFP's (3 offsets x 8 speeds x 4 times per lane) for the
+# start fitted to MFP's plan (--study fit): MFPConfig's arguments
+FIT_GRIDS = (
+    dict(lateral_offsets=(0.0,), n_speeds=8, times=(3.0, 5.0)),
+    dict(lateral_offsets=(0.0,), n_speeds=4, times=(4.0,)),
+)
+
+
+def grid_label(grid) -> str:
+    per_lane = len(grid.lateral_offsets) * grid.n_speeds * len(grid.times)
+    return f"{per_lane} MFP candidates per lane"
+
+
 def scenarios(seed: int, n: int):
     import stgjax
 
@@ -143,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.seed == 0:
         print("note: seed 0 is the benchmark's seed; tune on another", file=sys.stderr)
+    from stgjax.config import MFPConfig
+
     base = stgjax.PlannerConfig()
     batches = scenarios(args.seed, args.n)
     mfp = mfp_scores(batches, base)
@@ -186,10 +201,13 @@ def main(argv: list[str] | None = None) -> int:
     opt = base.optimiser
     studies["fit"] = [
         (
-            f"{n} starts, " + (f"fit to MFP in {f} steps" if f else "no MFP start"),
-            base.replace(optimiser=dataclasses.replace(opt, starts=n, fit_steps=f)),
+            f"{n} starts, "
+            + (f"fit to MFP in {f} steps" if f else "no MFP start")
+            + (f", {grid_label(g)}" if f else ""),
+            base.replace(optimiser=dataclasses.replace(opt, starts=n, fit_steps=f, fit_grid=g)),
         )
-        for n, f in ((2, 0), (3, 0), (2, 15), (2, 30))
+        for n, f, g in ((2, 0, opt.fit_grid), (3, 0, opt.fit_grid), (2, 30, opt.fit_grid))
+        + tuple((2, 30, MFPConfig(**g)) for g in FIT_GRIDS)
     ]
     studies["converge"] = [
         (

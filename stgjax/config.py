@@ -131,6 +131,29 @@ class PotentialConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class MFPConfig:
+    """The candidate grids of the Frenet baseline (``baselines.frenet``).
+
+    Attributes:
+      lateral_offsets: offsets around every lane centre [m].
+      n_speeds: terminal speeds, evenly from ``limits.v_min`` to ``limits.v_max``.
+      times: terminal times T [s], each <= horizon * dt.
+    """
+
+    lateral_offsets: tuple[float, ...] = (-0.5, 0.0, 0.5)
+    n_speeds: int = 8
+    times: tuple[float, ...] = (2.0, 3.0, 4.0, 5.0)
+
+    def __post_init__(self):
+        if not self.lateral_offsets:
+            raise ValueError("MFPConfig.lateral_offsets must not be empty")
+        if self.n_speeds < 1:
+            raise ValueError(f"MFPConfig.n_speeds={self.n_speeds} must be >= 1")
+        if not self.times or min(self.times) <= 0:
+            raise ValueError(f"MFPConfig.times={self.times} must be positive")
+
+
+@dataclasses.dataclass(frozen=True)
 class OptimiserConfig:
     """Online optimisation of the network weights for one scenario.
 
@@ -159,6 +182,8 @@ class OptimiserConfig:
         stress runs it met a cut-in it did not yield to (one collision in 33
         engaged events; ``benchmarks/RESULTS.md``, "A start from MFP's
         plan"). 0 (default): no such start, no MFP in the program.
+      fit_grid: the MFP candidate grid of that start (``MFPConfig``; MFP's
+        own by default).
       patience, tol: early stop: an attempt ends once its best objective
         (feasible first) has fallen by less than ``tol`` (relative) over
         ``patience`` consecutive steps; ``patience >= iters`` never stops early.
@@ -170,6 +195,7 @@ class OptimiserConfig:
     restarts: int = 2
     starts: int = 3
     fit_steps: int = 0
+    fit_grid: MFPConfig = MFPConfig()
     patience: int = 10
     tol: float = 1e-3
 
@@ -186,6 +212,11 @@ class OptimiserConfig:
             raise ValueError(f"OptimiserConfig.starts={self.starts!r} must be an int >= 1")
         if not isinstance(self.restarts, int) or self.restarts < 0:
             raise ValueError(f"OptimiserConfig.restarts={self.restarts} must be an int >= 0")
+        if not isinstance(self.fit_grid, MFPConfig):
+            raise ValueError(
+                f"OptimiserConfig.fit_grid must be a stgjax.baselines.MFPConfig, got "
+                f"{type(self.fit_grid).__name__}"
+            )
         _positive(self, "learning_rate")
         _positive(self, "clip_norm")
         _positive(self, "tol", minimum=0.0)

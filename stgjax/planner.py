@@ -72,7 +72,7 @@ def _fit_to_mfp(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Any:
     and that candidate's (``frenet``: feasible first, then the lowest
     U_total), in the planner's frame (``objective.shift``)."""
     shifted, _ = objective.shift(scenario)
-    target = frenet.best_candidate(shifted, cfg).positions  # (N+1, 2)
+    target = frenet.best_candidate(shifted, cfg, cfg.optimiser.fit_grid).positions  # (N+1, 2)
     tx = optax.adam(FIT_LEARNING_RATE)
 
     def tracking(p):

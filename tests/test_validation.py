@@ -90,6 +90,10 @@ def test_limits_reject(kw, field):
         (lambda: stgjax.OptimiserConfig(starts=0), "starts"),
         (lambda: stgjax.OptimiserConfig(fit_steps=-1), "fit_steps"),
         (lambda: stgjax.OptimiserConfig(fit_steps=1.5), "fit_steps"),
+        (
+            lambda: stgjax.OptimiserConfig(fit_grid=(0.0,)),
+            "fit_grid must be a stgjax.baselines.MFPConfig",
+        ),
         (lambda: stgjax.OptimiserConfig(patience=0), "patience"),
         (lambda: stgjax.PlannerConfig(horizon=2.5), "horizon"),
         (lambda: stgjax.PlannerConfig(comfort=-1.0), "comfort"),

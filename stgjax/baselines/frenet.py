@@ -19,40 +19,15 @@ horizon is 5 s, so times stop there.
 
 from __future__ import annotations
 
-import dataclasses
-
 import flax.struct
 import jax
 import jax.numpy as jnp
 
 from stgjax import metrics, potentials
-from stgjax.config import PlannerConfig
+from stgjax.config import MFPConfig, PlannerConfig
 from stgjax.types import Scenario
 
 TIE_BREAK = 1e-4
-
-
-@dataclasses.dataclass(frozen=True)
-class MFPConfig:
-    """Candidate grids.
-
-    Attributes:
-      lateral_offsets: offsets around every lane centre [m].
-      n_speeds: terminal speeds, evenly from ``limits.v_min`` to ``limits.v_max``.
-      times: terminal times T [s], each <= horizon * dt.
-    """
-
-    lateral_offsets: tuple[float, ...] = (-0.5, 0.0, 0.5)
-    n_speeds: int = 8
-    times: tuple[float, ...] = (2.0, 3.0, 4.0, 5.0)
-
-    def __post_init__(self):
-        if not self.lateral_offsets:
-            raise ValueError("MFPConfig.lateral_offsets must not be empty")
-        if self.n_speeds < 1:
-            raise ValueError(f"MFPConfig.n_speeds={self.n_speeds} must be >= 1")
-        if not self.times or min(self.times) <= 0:
-            raise ValueError(f"MFPConfig.times={self.times} must be positive")
 
 
 @flax.struct.dataclass
