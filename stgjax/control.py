@@ -13,7 +13,8 @@ What a step decides, in order:
 
 1. **Critical** (``critical``): inside the RSS distance without a response
    time, or stopping behind the lead's worst case needs more than the
-   planner may brake. Checked every step, not only at replans: a lead that
+   planner may brake; the lead includes a car predicted to move into the
+   ego's path (``_lead``). Checked every step, not only at replans: a lead that
    brakes hard between two replans is met at the next step (0.1 s), not at
    the next replan (up to ``execute`` steps). The fail-safe (``fail_safe``)
    is derived anew from the scene and executed; no plan is made.
@@ -52,16 +53,26 @@ from stgjax.types import Scenario
 
 
 def _lead(scene: Scenario) -> tuple[jax.Array, jax.Array]:
-    """Gap [m] and speed [m/s] of the ego's lead at k = 0 (``NO_ACTOR_GAP``, 0 without)."""
-    s_lead, v_lead, _, _ = behavior.lead_and_rear(
-        scene.ego[:2],
-        scene.ego_size,
-        scene.actors[0],
-        scene.actor_speed[0],
-        scene.actor_valid[0],
-        scene.actor_size,
+    """Gap [m] and speed [m/s] now of the ego's nearest lead (``NO_ACTOR_GAP``,
+    0 without): an actor ahead now that is in the ego's path (``safety.leads``)
+    at its lateral position of any predicted step, the ego keeping its d. A car
+    predicted to move into the lane (``predict.lateral_shift``) is a lead
+    before its body overlaps the ego's."""
+    now = scene.actors[0]
+    path = jnp.stack(
+        [jnp.broadcast_to(now[:, 0], scene.actors.shape[:2]), scene.actors[..., 1]], -1
     )
-    return s_lead, v_lead
+    lead, gap = safety.leads(
+        scene.ego[:2], scene.ego_size, path, scene.actor_size, scene.actor_valid
+    )  # (N+1, A): the actors' s now, their d of each step
+    ahead = jnp.any(lead, axis=0) & scene.actor_valid[0]
+    gaps = jnp.where(ahead, gap[0], behavior.NO_ACTOR_GAP)
+    i = jnp.argmin(gaps)
+    has = jnp.any(ahead)
+    return (
+        jnp.where(has, gaps[i], behavior.NO_ACTOR_GAP),
+        jnp.where(has, scene.actor_speed[0, i], 0.0),
+    )
 
 
 def stopping_decel(scene: Scenario) -> jax.Array:

@@ -237,3 +237,32 @@ def test_a_car_moving_into_the_lane_is_a_lead_within_the_horizon():
     plan = jax.numpy.asarray(_keep_speed(moving), jax.numpy.float32)
     assert not bool(metrics.is_feasible(plan, moving, SMALL))
     assert bool(metrics.is_feasible(plan, kept, SMALL))
+
+
+def test_a_car_predicted_to_move_into_the_lane_is_the_fail_safes_lead():
+    """A car one lane over (3.2 m), 20 m ahead bumper to bumper at 15 m/s,
+    moving toward the ego's lane at 1 m/s; the ego at 20 m/s. By hand (default limits, as in
+    ``_critical_by_hand``): stopping behind its stop needs 20^2 / (2 (20 -
+    3.515625 + 15^2 / 16)) = 6.548 m/s^2 > 2 * 3: critical. Kept in its lane,
+    it is nobody's lead: the comfort 3 m/s^2, not critical."""
+    template = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0])
+    sd, size = np.array([[24.5, -3.2]]), np.array([[4.5, 1.8]])
+
+    def scene(hold):
+        return builders.scene_at(
+            template,
+            [0, 0, 20, 0],
+            [0, 0],
+            sd,
+            [15.0],
+            [0.0],
+            size,
+            lateral_speed=[1.0],
+            lateral_hold=hold,
+        )
+
+    want = 400.0 / (2 * (20.0 - 3.515625 + 225.0 / 16))
+    assert bool(control.critical(scene(2.0)))
+    np.testing.assert_allclose(float(control.fail_safe_decel(scene(2.0))), want, rtol=1e-5)
+    assert not bool(control.critical(scene(0.0)))
+    np.testing.assert_allclose(float(control.fail_safe_decel(scene(0.0))), 3.0, rtol=1e-6)
