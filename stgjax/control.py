@@ -47,23 +47,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stgjax import behavior, checks, metrics, replanning, safety
+from stgjax import behavior, checks, metrics, predict, replanning, safety
 from stgjax.config import PlannerConfig
 from stgjax.types import Scenario
+
+# s, how far ahead the fail-safe looks for a car moving into the ego's path: the
+# prediction's lateral hold, after which a predicted actor keeps its d
+LEAD_LOOKAHEAD = predict.LATERAL_HOLD
 
 
 def _lead(scene: Scenario) -> tuple[jax.Array, jax.Array]:
     """Gap [m] and speed [m/s] now of the ego's nearest lead (``NO_ACTOR_GAP``,
     0 without): an actor ahead now that is in the ego's path (``safety.leads``)
-    at its lateral position of any predicted step, the ego keeping its d. A car
-    predicted to move into the lane (``predict.lateral_shift``) is a lead
-    before its body overlaps the ego's."""
+    at its lateral position of any predicted step within ``LEAD_LOOKAHEAD``,
+    the ego keeping its d. A car predicted to move into the lane
+    (``predict.lateral_shift``) is a lead before its body overlaps the ego's;
+    one that moves in later is the planner's to meet."""
     now = scene.actors[0]
     path = jnp.stack(
         [jnp.broadcast_to(now[:, 0], scene.actors.shape[:2]), scene.actors[..., 1]], -1
     )
+    soon = jnp.arange(scene.actors.shape[0])[:, None] * scene.dt <= LEAD_LOOKAHEAD + 1e-6
     lead, gap = safety.leads(
-        scene.ego[:2], scene.ego_size, path, scene.actor_size, scene.actor_valid
+        scene.ego[:2], scene.ego_size, path, scene.actor_size, scene.actor_valid & soon
     )  # (N+1, A): the actors' s now, their d of each step
     ahead = jnp.any(lead, axis=0) & scene.actor_valid[0]
     gaps = jnp.where(ahead, gap[0], behavior.NO_ACTOR_GAP)
