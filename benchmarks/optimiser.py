@@ -206,8 +206,13 @@ def main(argv: list[str] | None = None) -> int:
             + (f", {grid_label(g)}" if f else ""),
             base.replace(optimiser=dataclasses.replace(opt, starts=n, fit_steps=f, fit_grid=g)),
         )
-        for n, f, g in ((2, 0, opt.fit_grid), (3, 0, opt.fit_grid), (2, 30, opt.fit_grid))
-        + tuple((2, 30, MFPConfig(**g)) for g in FIT_GRIDS)
+        for n, f, g in (
+            (2, 0, opt.fit_grid),
+            (3, 0, opt.fit_grid),
+            (2, 30, opt.fit_grid),
+            (2, 15, opt.fit_grid),
+            *((2, s, MFPConfig(**g)) for g in FIT_GRIDS for s in (30, 15)),
+        )
     ]
     studies["converge"] = [
         (
