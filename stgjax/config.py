@@ -178,9 +178,10 @@ class OptimiserConfig:
         (``objective.teacher_forced``), then optimised like any start. With
         30 steps and two starts it beat MFP in 84-88% of the bench's seed 0
         and 77-83% of seed 11 over three keys (three random starts: 71-76%,
-        64-70%) for 1.1-1.3x their time, but not by default: in the SUMO
-        stress runs it met a cut-in it did not yield to (one collision in 33
-        engaged events; ``benchmarks/RESULTS.md``, "A start from MFP's
+        64-70%) for 1.1-1.3x their time (1.6-2.0x two random starts'), but
+        not by default: it does not cut the key spread, and its SUMO stress
+        collision (a cut-in, before the prediction held lateral speeds) is
+        gone only since (``benchmarks/RESULTS.md``, "A start from MFP's
         plan"). 0 (default): no such start, no MFP in the program.
       fit_grid: the MFP candidate grid of that start (``MFPConfig``; MFP's
         own by default).
