@@ -250,8 +250,13 @@ def _predict_jit(predictor, horizon: int, dt: float):
 
     def go(sd, speed, accel, lateral_speed, lateral_hold):
         pred = predictor(sd, speed, accel, horizon, dt)
-        if pred.shape != (horizon + 1, sd.shape[0], 2):
-            return pred, pred[..., 0]  # the caller names the wrong shape
+        a = sd.shape[0]
+        if pred.shape != (horizon + 1, a, 2):  # shapes are static: raised while tracing
+            name = getattr(predictor, "__name__", "predictor")
+            raise ValueError(
+                f"predictor {name} returned shape {pred.shape} for {a} actors; it must "
+                f"return ({horizon + 1}, {a}, 2) = (horizon + 1, actors, (s, d))"
+            )
         shift = predict.lateral_shift(lateral_speed, horizon, dt, lateral_hold)
         pred = pred.at[..., 1].add(shift)
         return pred, predict.speeds(pred, dt)
@@ -320,12 +325,6 @@ def scene_at(
         f32(pad(lateral)),
         f32(lateral_hold),
     )
-    if pred.shape != (n + 1, a, 2):
-        name = getattr(predictor, "__name__", "predictor")
-        raise ValueError(
-            f"predictor {name} returned shape {pred.shape} for {a} actors; it must "
-            f"return ({n + 1}, {a}, 2) = (horizon + 1, actors, (s, d))"
-        )
     valid = np.zeros((n + 1, a), bool)
     valid[:, :m] = True
     sizes = np.tile(np.float32(DEFAULT_CAR_SIZE), (a, 1))

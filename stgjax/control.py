@@ -57,28 +57,25 @@ LEAD_LOOKAHEAD = predict.LATERAL_HOLD
 
 
 def _lead(scene: Scenario) -> tuple[jax.Array, jax.Array]:
-    """Gap [m] and speed [m/s] now of the ego's nearest lead (``NO_ACTOR_GAP``,
-    0 without): an actor ahead now that is in the ego's path (``safety.leads``)
-    at its lateral position of any predicted step within ``LEAD_LOOKAHEAD``,
-    the ego keeping its d. A car predicted to move into the lane
+    """Gap [m] and speed [m/s] now of the ego's nearest lead
+    (``behavior.lead_and_rear``; ``NO_ACTOR_GAP``, 0 without), each actor at
+    its s now and at the predicted d nearest the ego's of its valid steps
+    within ``LEAD_LOOKAHEAD``: a car predicted to move into the ego's path
     (``predict.lateral_shift``) is a lead before its body overlaps the ego's;
     one that moves in later is the planner's to meet."""
-    now = scene.actors[0]
-    path = jnp.stack(
-        [jnp.broadcast_to(now[:, 0], scene.actors.shape[:2]), scene.actors[..., 1]], -1
+    soon = jnp.arange(scene.actors.shape[0]) * scene.dt <= LEAD_LOOKAHEAD + 1e-6  # (N+1,)
+    seen = soon[:, None] & scene.actor_valid  # (N+1, A)
+    off = jnp.where(seen, jnp.abs(scene.actors[..., 1] - scene.ego[1]), jnp.inf)
+    d_near = jnp.take_along_axis(scene.actors[..., 1], jnp.argmin(off, 0)[None], 0)[0]  # (A,)
+    s_lead, v_lead, _, _ = behavior.lead_and_rear(
+        scene.ego[:2],
+        scene.ego_size,
+        jnp.stack([scene.actors[0, :, 0], d_near], -1),
+        scene.actor_speed[0],
+        scene.actor_valid[0],
+        scene.actor_size,
     )
-    soon = jnp.arange(scene.actors.shape[0])[:, None] * scene.dt <= LEAD_LOOKAHEAD + 1e-6
-    lead, gap = safety.leads(
-        scene.ego[:2], scene.ego_size, path, scene.actor_size, scene.actor_valid & soon
-    )  # (N+1, A): the actors' s now, their d of each step
-    ahead = jnp.any(lead, axis=0) & scene.actor_valid[0]
-    gaps = jnp.where(ahead, gap[0], behavior.NO_ACTOR_GAP)
-    i = jnp.argmin(gaps)
-    has = jnp.any(ahead)
-    return (
-        jnp.where(has, gaps[i], behavior.NO_ACTOR_GAP),
-        jnp.where(has, scene.actor_speed[0, i], 0.0),
-    )
+    return s_lead, v_lead
 
 
 def stopping_decel(scene: Scenario) -> jax.Array:
