@@ -167,22 +167,18 @@ class OptimiserConfig:
         random weights of the key (with ``fit_steps``: MFP's plan), (2) the
         neutral plan, (3 on) the random weights of ``fold_in(key, r)``. One
         start leaves the plan to the luck of the key (median high-density
-        U_total 125-141 over four keys on 30 SUMO scenarios of seed 7); three
-        (the default; two before) won more scenarios against MFP on the
-        tuning seeds 5 and 7 for 1.5x the steps and 1.24-1.37x the time
-        (``benchmarks/RESULTS.md``).
-      fit_steps: > 0: the first start is the best MFP candidate instead
+        U_total 125-141 over four keys on 30 SUMO scenarios of seed 7).
+      fit_steps: > 0 (default 15): the first start is the best MFP candidate
         (``baselines.frenet``): the key's weights with the output layer
         zeroed, fitted in this many Adam steps so that each step's next
         position from the candidate's state is the candidate's
-        (``objective.teacher_forced``), then optimised like any start. With
-        30 steps and two starts it beat MFP in 84-88% of the bench's seed 0
-        and 77-83% of seed 11 over three keys (three random starts: 71-76%,
-        64-70%) for 1.1-1.3x their time (1.6-2.0x two random starts'), but
-        not by default: it does not cut the key spread, and its SUMO stress
-        collision (a cut-in, before the prediction held lateral speeds) is
-        gone only since (``benchmarks/RESULTS.md``, "A start from MFP's
-        plan"). 0 (default): no such start, no MFP in the program.
+        (``objective.teacher_forced``), then optimised like any start. Chosen
+        on the tuning seeds 5 and 7 (``benchmarks/RESULTS.md``, "A start from
+        MFP's plan"): with the neutral start (``starts=2``) it beat MFP in
+        >= 73% of their scenarios per density for every key, where three
+        random starts (the default before) won 64-70% on the held-out seed
+        11, in 0.9x their time (30 fitting steps: 1.1-1.3x). 0: no
+        such start, no MFP in the program.
       fit_grid: the MFP candidate grid of that start (``MFPConfig``; MFP's
         own by default).
       patience, tol: early stop: an attempt ends once its best objective
@@ -194,8 +190,8 @@ class OptimiserConfig:
     learning_rate: float = 3e-3
     clip_norm: float = 10.0
     restarts: int = 2
-    starts: int = 3
-    fit_steps: int = 0
+    starts: int = 2
+    fit_steps: int = 15
     fit_grid: MFPConfig = MFPConfig()
     patience: int = 10
     tol: float = 1e-3

@@ -61,9 +61,9 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
 
     Routine 1's limits jump where a gap crosses a safe distance (inside it,
     the lead's speed caps the window and braking may double), so within
-    ``tolerance.gap`` of that edge a step keeps the limits of either side:
-    float32 rounding of the positions (s measured from the ego or not) must
-    not decide feasibility. With ``PlannerConfig.safety_margin`` a step may
+    ``tolerance.gap`` of that edge, on either side of it, a step keeps the
+    limits of either side: float32 rounding of the positions (s measured
+    from the ego or not) must not decide feasibility. With ``PlannerConfig.safety_margin`` a step may
     also keep the limits the planner applied (every gap shorter by it: inside
     the margin it may brake harder).
     """
@@ -87,8 +87,10 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
         return speed_bad | long_bad | lat_bad
 
     def step(pos, v, act, spd, val, v_next, a_next, pos_next):
-        limits_bad = bad(pos, v, act, spd, val, v_next, a_next, 0.0) & bad(
-            pos, v, act, spd, val, v_next, a_next, tol.gap
+        limits_bad = (
+            bad(pos, v, act, spd, val, v_next, a_next, 0.0)
+            & bad(pos, v, act, spd, val, v_next, a_next, tol.gap)
+            & bad(pos, v, act, spd, val, v_next, a_next, -tol.gap)
         )
         if cfg.safety_margin:  # or the limits the planner applied, gaps shortened by it
             limits_bad &= bad(pos, v, act, spd, val, v_next, a_next, -cfg.safety_margin)

@@ -29,10 +29,11 @@ DT = 0.1
 T = np.arange(N + 1) * DT
 
 # Small but complete: every test that plans shares this config, so it compiles once.
-# One start, the key's draw (test_optimiser plans with the MFP start too).
+# One start, the key's draw, without the default's MFP start (test_optimiser plans
+# with it).
 SMALL = stgjax.PlannerConfig(
     model=stgjax.ModelConfig(n_virtual=5, width=16, heads=2, mlp_hidden=32),
-    optimiser=stgjax.OptimiserConfig(iters=15, learning_rate=1e-2, starts=1),
+    optimiser=stgjax.OptimiserConfig(iters=15, learning_rate=1e-2, starts=1, fit_steps=0),
 )
 
 

@@ -297,6 +297,22 @@ def test_feasibility_keeps_either_sides_limits_at_the_edge_of_a_safe_distance():
     deeper = sc.replace(actors=sc.actors.at[..., 0].add(-0.1))
     assert bool(metrics.kinematic_violations(positions, deeper, cfg)[0])
 
+    # the mirror case (seed 0 high #58: the planner's float32 gap put the ego
+    # inside, the test's 2 cm outside): an ego 2.5 cm outside may brake at the
+    # inside's doubled rate, which the outside's comfort rate forbids
+    v = float(safety.rss_speed(gap - cfg.tolerance.gap / 2, v_lead, lim))  # d_safe = gap - 2.5 cm
+    assert float(safety.safe_distance(v, v_lead, lim)) < gap
+    sc = stgjax.make_scenario([0.0, 0.0, v, 0.0], actors, speed)
+    (lo_out, _), (lo_in, hi_in) = window(0.0), window(-cfg.tolerance.gap)
+    v_next = lo_in  # braking at 6 m/s^2, the inside's floor ...
+    assert v_next <= hi_in + 1e-6  # ... inside the inside's window
+    assert v_next < lo_out - cfg.tolerance.speed  # and below the outside's floor
+    s = np.concatenate([[0.0], v_next * T[1:]])
+    positions = jnp.asarray(np.stack([s, np.zeros_like(s)], 1), jnp.float32)
+    assert not bool(metrics.kinematic_violations(positions, sc, cfg)[0])
+    # 10 cm outside (beyond the tolerance) the outside's floor holds
+    farther = sc.replace(actors=sc.actors.at[..., 0].add(0.1))
+    assert bool(metrics.kinematic_violations(positions, farther, cfg)[0])
 
 def test_critical_once_stopping_needs_more_than_the_planners_braking():
     # the traced stress case: the ego at 16 m/s, its lead 20.1 m (bumper gap)
