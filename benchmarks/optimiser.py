@@ -221,7 +221,12 @@ def main(argv: list[str] | None = None) -> int:
                 optimiser=dataclasses.replace(base.optimiser, starts=n, iters=k, patience=p, tol=t)
             ),
         )
-        for n, k, p, t in ((2, 25, 10**6, 1e-3), (2, 50, 15, 1e-4), (2, 100, 10**6, 1e-3))
+        for n, k, p, t in (
+            (2, 30, 10, 1e-3),  # the defaults' steps
+            (2, 25, 10**6, 1e-3),
+            (2, 50, 15, 1e-4),
+            (2, 100, 10**6, 1e-3),
+        )
     ]
     studies["stop"] = [
         (

@@ -63,9 +63,10 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
     the lead's speed caps the window and braking may double), so within
     ``tolerance.gap`` of that edge, on either side of it, a step keeps the
     limits of either side: float32 rounding of the positions (s measured
-    from the ego or not) must not decide feasibility. With ``PlannerConfig.safety_margin`` a step may
-    also keep the limits the planner applied (every gap shorter by it: inside
-    the margin it may brake harder).
+    from the ego or not) must not decide feasibility. With
+    ``PlannerConfig.safety_margin`` a step may also keep the limits the
+    planner applied (every gap shorter by it: inside the margin it may brake
+    harder).
     """
     vel, acc, _ = kinematics(positions, scenario, cfg.dt)
     tol = cfg.tolerance

@@ -121,7 +121,7 @@ def test_early_stop_ends_a_converged_attempt():
 
 
 def test_the_starts_keep_the_best_of_the_random_the_neutral_and_a_second_random_plan():
-    # without the MFP start (fit_steps = 0, the default) attempt 0 is the key's draw
+    # without the MFP start (fit_steps = 0, as in SMALL) attempt 0 is the key's draw
     sc = SCENARIOS[1]
     two = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, starts=2, restarts=0))
     one = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, restarts=0))
@@ -133,8 +133,9 @@ def test_the_starts_keep_the_best_of_the_random_the_neutral_and_a_second_random_
     neutral = stgjax.replan(sc, two, params, opt_state)
     want = min(float(random.objective), float(neutral.objective))
     np.testing.assert_allclose(float(best.objective), want, rtol=1e-3)
-    # a third start (the default's): the random weights of fold_in(key, 2), the
-    # best of the three kept (all three feasible here, so the lowest objective)
+    # a third start (the default before the MFP start): the random weights of
+    # fold_in(key, 2), the best of the three kept (all three feasible here, so
+    # the lowest objective)
     three = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, starts=3, restarts=0))
     params, opt_state = planner._init(sc, three, jax.random.fold_in(jax.random.key(0), 2))
     third = stgjax.replan(sc, three, params, opt_state)

@@ -314,6 +314,7 @@ def test_feasibility_keeps_either_sides_limits_at_the_edge_of_a_safe_distance():
     farther = sc.replace(actors=sc.actors.at[..., 0].add(0.1))
     assert bool(metrics.kinematic_violations(positions, farther, cfg)[0])
 
+
 def test_critical_once_stopping_needs_more_than_the_planners_braking():
     # the traced stress case: the ego at 16 m/s, its lead 20.1 m (bumper gap)
     # ahead at 5.73 m/s and braking. A standing ego's safe distance is
