@@ -175,10 +175,10 @@ class OptimiserConfig:
         (``objective.teacher_forced``), then optimised like any start. Chosen
         on the tuning seeds 5 and 7 (``benchmarks/RESULTS.md``, "A start from
         MFP's plan"): with the neutral start (``starts=2``) it beat MFP in
-        >= 73% of their scenarios per density for every key, where three
-        random starts (the default before) won 64-70% on the held-out seed
-        11, in 0.9x their time (30 fitting steps: 1.1-1.3x). 0: no
-        such start, no MFP in the program.
+        >= 73% of their scenarios per density for every key (three random
+        starts, the default before: 67-83%) and in 75-84% of the held-out
+        seed 11's (64-70%), in 0.8-0.9x their time (30 fitting steps:
+        1.0-1.3x). 0: no such start, no MFP in the program.
       fit_grid: the MFP candidate grid of that start (``MFPConfig``; MFP's
         own by default).
       patience, tol: early stop: an attempt ends once its best objective
@@ -228,7 +228,9 @@ class Tolerance:
       accel: m/s^2 on the acceleration limits.
       road: m on the road bounds.
       gap: m by which a step may take the ego deeper into a lead's safe
-        distance (``metrics.distance_violations``).
+        distance (``metrics.distance_violations``), and the band either side
+        of a safe distance's edge in which a step keeps either side's
+        Routine 1 limits (``metrics.kinematic_violations``).
     """
 
     speed: float = 1e-2

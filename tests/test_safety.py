@@ -298,7 +298,7 @@ def test_feasibility_keeps_either_sides_limits_at_the_edge_of_a_safe_distance():
     assert bool(metrics.kinematic_violations(positions, deeper, cfg)[0])
 
     # the mirror case (seed 0 high #58: the planner's float32 gap put the ego
-    # inside, the test's 2 cm outside): an ego 2.5 cm outside may brake at the
+    # inside, the scorer's 2 cm outside): an ego 2.5 cm outside may brake at the
     # inside's doubled rate, which the outside's comfort rate forbids
     v = float(safety.rss_speed(gap - cfg.tolerance.gap / 2, v_lead, lim))  # d_safe = gap - 2.5 cm
     assert float(safety.safe_distance(v, v_lead, lim)) < gap
