@@ -88,13 +88,12 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
         return speed_bad | long_bad | lat_bad
 
     def step(pos, v, act, spd, val, v_next, a_next, pos_next):
-        limits_bad = (
-            bad(pos, v, act, spd, val, v_next, a_next, 0.0)
-            & bad(pos, v, act, spd, val, v_next, a_next, tol.gap)
-            & bad(pos, v, act, spd, val, v_next, a_next, -tol.gap)
+        # bad only if bad at every slack: the gaps as they are, either side of a
+        # safe distance's edge, and the planner's own gaps (shorter by the margin)
+        slacks = (0.0, tol.gap, -tol.gap) + ((-cfg.safety_margin,) if cfg.safety_margin else ())
+        limits_bad = functools.reduce(
+            jnp.logical_and, (bad(pos, v, act, spd, val, v_next, a_next, x) for x in slacks)
         )
-        if cfg.safety_margin:  # or the limits the planner applied, gaps shortened by it
-            limits_bad &= bad(pos, v, act, spd, val, v_next, a_next, -cfg.safety_margin)
         road_bad = (pos_next[1] < scenario.d_lower - tol.road) | (
             pos_next[1] > scenario.d_upper + tol.road
         )
