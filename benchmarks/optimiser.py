@@ -12,8 +12,8 @@ optimiser steps used (early stop), the median step of the returned iterate,
 and seconds per plan (steady state, the batch split over 2 host devices
 unless XLA_FLAGS says otherwise). ``--study iters`` varies K with early
 stopping off; ``comfort`` compares the comfort choices (the comfort term's
-weight, hard jerk bounds); ``starts`` one to four starts; ``fit`` the start fitted to MFP's plan
-(``OptimiserConfig.fit_steps``) against random starts; ``converge`` more
+weight, hard jerk bounds); ``starts`` one to four starts; ``pull`` the start pulled toward MFP's plan
+(``OptimiserConfig.pull``) against random starts; ``converge`` more
 steps per start (the key spread against the time); ``stop`` the early stop's
 patience and tolerance; ``lr`` Adam's learning rate (steps used against plan
 quality); ``model`` the network's size (``MODELS``).
@@ -48,8 +48,8 @@ MODELS = (
 
 
 # coarser grids than MFP's (3 offsets x 8 speeds x 4 times per lane) for the
-# start fitted to MFP's plan (--study fit): MFPConfig's arguments
-FIT_GRIDS = (
+# start pulled toward MFP's plan (--study pull): MFPConfig's arguments
+PULL_GRIDS = (
     dict(lateral_offsets=(0.0,), n_speeds=8, times=(3.0, 5.0)),
     dict(lateral_offsets=(0.0,), n_speeds=4, times=(4.0,)),
 )
@@ -199,19 +199,23 @@ def main(argv: list[str] | None = None) -> int:
         for n, p in ((1, 10), (2, 10), (3, 10), (4, 10), (4, 5))
     ]
     opt = base.optimiser
-    studies["fit"] = [
+    studies["pull"] = [
         (
             f"{n} starts, "
-            + (f"fit to MFP in {f} steps" if f else "no MFP start")
-            + (f", {grid_label(g)}" if f else ""),
-            base.replace(optimiser=dataclasses.replace(opt, starts=n, fit_steps=f, fit_grid=g)),
+            + (f"pull {w:g} over {t} steps" if w else "no MFP start")
+            + (f", {grid_label(g)}" if w else ""),
+            base.replace(
+                optimiser=dataclasses.replace(opt, starts=n, pull=w, pull_steps=t, pull_grid=g)
+            ),
         )
-        for n, f, g in (
-            (2, 0, opt.fit_grid),
-            (3, 0, opt.fit_grid),
-            (2, 30, opt.fit_grid),
-            (2, 15, opt.fit_grid),
-            *((2, s, MFPConfig(**g)) for g in FIT_GRIDS for s in (30, 15)),
+        for n, w, t, g in (
+            (2, 0.0, 20, opt.pull_grid),
+            (3, 0.0, 20, opt.pull_grid),
+            (2, 1.0, 20, opt.pull_grid),
+            (2, 1.0, 10, opt.pull_grid),
+            (2, 10.0, 10, opt.pull_grid),
+            (2, 0.3, 25, opt.pull_grid),
+            *((2, 1.0, 20, MFPConfig(**g)) for g in PULL_GRIDS),
         )
     ]
     studies["converge"] = [

@@ -164,22 +164,22 @@ class OptimiserConfig:
       restarts: when no iterate is feasible, re-initialise the weights (from
         ``fold_in(key, r)``) and optimise again, at most this many times.
       starts: initialisations always optimised, the best plan kept: (1) the
-        random weights of the key (with ``fit_steps``: MFP's plan), (2) the
-        neutral plan, (3 on) the random weights of ``fold_in(key, r)``. One
-        start leaves the plan to the luck of the key (median high-density
-        U_total 125-141 over four keys on 30 SUMO scenarios of seed 7).
-      fit_steps: > 0 (default 15): the first start is the best MFP candidate
-        (``baselines.frenet``): the key's weights with the output layer
-        zeroed, fitted in this many Adam steps so that each step's next
-        position from the candidate's state is the candidate's
-        (``objective.teacher_forced``), then optimised like any start. Chosen
-        on the tuning seeds 5 and 7 (``benchmarks/RESULTS.md``, "A start from
-        MFP's plan"): with the neutral start (``starts=2``) it beat MFP in
-        >= 73% of their scenarios per density for every key (three random
-        starts, the default before: 67-83%) and in 75-84% of the held-out
-        seed 11's (64-70%), in 0.8-0.9x their time (30 fitting steps:
-        1.0-1.3x). 0: no such start, no MFP in the program.
-      fit_grid: the MFP candidate grid of that start (``MFPConfig``; MFP's
+        neutral plan pulled toward MFP's (``pull``; with ``pull = 0`` the
+        random weights of the key), (2) the neutral plan, (3 on) the random
+        weights of ``fold_in(key, r)``. One start leaves the plan to the luck
+        of the key (median high-density U_total 125-141 over four keys on 30
+        SUMO scenarios of seed 7).
+      pull: > 0 (default 1.0) [1/m^2]: the first start's steps also descend
+        this weight, fading linearly to 0 over ``pull_steps`` steps, times the
+        squared distance [m^2] summed over the horizon between the rollout and
+        the best MFP candidate (``baselines.frenet``): a continuation from
+        the neutral plan toward MFP's, judged on the plain objective. Every
+        key starts from the same plan, so the key moves the result less than
+        a start fitted to MFP's plan did. 0: no such start, no MFP in the
+        program.
+      pull_steps: the steps over which the pull fades (default 20); the
+        early stop waits for them.
+      pull_grid: the MFP candidate grid of that start (``MFPConfig``; MFP's
         own by default).
       patience, tol: early stop: an attempt ends once its best objective
         (feasible first) has fallen by less than ``tol`` (relative) over
@@ -191,13 +191,14 @@ class OptimiserConfig:
     clip_norm: float = 10.0
     restarts: int = 2
     starts: int = 2
-    fit_steps: int = 15
-    fit_grid: MFPConfig = MFPConfig()
+    pull: float = 1.0
+    pull_steps: int = 20
+    pull_grid: MFPConfig = MFPConfig()
     patience: int = 10
     tol: float = 1e-3
 
     def __post_init__(self):
-        for name, least in (("iters", 1), ("patience", 1), ("fit_steps", 0)):
+        for name, least in (("iters", 1), ("patience", 1), ("pull_steps", 1)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < least:
                 raise ValueError(f"OptimiserConfig.{name}={value!r} must be an int >= {least}")
@@ -209,14 +210,17 @@ class OptimiserConfig:
             raise ValueError(f"OptimiserConfig.starts={self.starts!r} must be an int >= 1")
         if not isinstance(self.restarts, int) or self.restarts < 0:
             raise ValueError(f"OptimiserConfig.restarts={self.restarts} must be an int >= 0")
-        if not isinstance(self.fit_grid, MFPConfig):
+        if not isinstance(self.pull_grid, MFPConfig):
             raise ValueError(
-                f"OptimiserConfig.fit_grid must be a stgjax.baselines.MFPConfig, got "
-                f"{type(self.fit_grid).__name__}"
+                f"OptimiserConfig.pull_grid must be a stgjax.baselines.MFPConfig, got "
+                f"{type(self.pull_grid).__name__}"
             )
         _positive(self, "learning_rate")
         _positive(self, "clip_norm")
         _positive(self, "tol", minimum=0.0)
+        if isinstance(self.pull, bool) or not isinstance(self.pull, numbers.Real):
+            raise ValueError(f"OptimiserConfig.pull={self.pull!r} must be a float >= 0")
+        _positive(self, "pull", minimum=0.0)
 
 
 @dataclasses.dataclass(frozen=True)

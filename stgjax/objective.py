@@ -159,23 +159,6 @@ def _decide(net, params, state, xs, scenario, cfg, probe=None):
     return y, attention, s_dot_max, sown
 
 
-def teacher_forced(
-    params: Any, scenario: Scenario, cfg: PlannerConfig, positions: jax.Array
-) -> jax.Array:
-    """(N, 2) [m]: the network's next (s, d) from every state of the reference
-    trajectory ``positions`` (N+1, 2) (teacher forcing: the steps are
-    independent, one vmapped network call instead of ``rollout``'s scan).
-    Velocities and accelerations of the reference by finite differences from
-    the scenario's ego state, as ``rollout`` forms them."""
-    vel = jnp.concatenate([scenario.ego[None, 2:4], jnp.diff(positions, axis=0) / cfg.dt])
-    acc = jnp.concatenate([scenario.ego_accel[None], jnp.diff(vel, axis=0) / cfg.dt])
-    states = jnp.concatenate([positions, vel, acc], axis=-1)[:-1]
-    net = STGNet(cfg.model)
-    xs = _step_inputs(scenario)
-    decide = lambda state, x: _decide(net, params, state, x, scenario, cfg)[0]  # noqa: E731
-    return jax.vmap(decide)(states, xs)
-
-
 def make_probes(scenario: Scenario, cfg: PlannerConfig) -> Any:
     """Zero perturbations of every weight matrix's product, (N, ...) each
     (``model.matmul``): ``init(..., mutable=True)`` creates them with the

@@ -9,8 +9,9 @@ best feasible iterate.
 over a batch and ``closed_loop.drive`` in receding horizon.
 
 "Online" means there is no training set: each scenario's weights start from
-the same initialisations (``_start``: the key's random draws, the neutral
-plan, optionally MFP's plan) and are fitted to that scenario's own rollout.
+the same initialisations (``_start``: the neutral plan, pulled toward MFP's
+plan or not, and the key's random draws) and are fitted to that scenario's
+own rollout.
 Replanning warm-starts from the previous weights (``replanning``).
 """
 
@@ -62,46 +63,36 @@ def _init(
     return params, optimiser(cfg).init(params)
 
 
-FIT_LEARNING_RATE = 1e-2  # Adam's step size while fitting a start to MFP's plan
-
-
-def _fit_to_mfp(params: Any, scenario: Scenario, cfg: PlannerConfig) -> Any:
-    """The weights ``params`` after ``fit_steps`` Adam steps on the squared
-    distance [m^2], summed over the horizon, between each step's next
-    position from the best MFP candidate's state (``objective.teacher_forced``)
-    and that candidate's (``frenet``: feasible first, then the lowest
-    U_total), in the planner's frame (``objective.shift``)."""
-    shifted, _ = objective.shift(scenario)
-    target = frenet.best_candidate(shifted, cfg, cfg.optimiser.fit_grid).positions  # (N+1, 2)
-    tx = optax.adam(FIT_LEARNING_RATE)
-
-    def tracking(p):
-        return jnp.sum((objective.teacher_forced(p, shifted, cfg, target) - target[1:]) ** 2)
-
-    def step(_, carry):
-        p, s = carry
-        updates, s = tx.update(jax.grad(tracking)(p), s, p)
-        return optax.apply_updates(p, updates), s
-
-    steps = cfg.optimiser.fit_steps
-    return jax.lax.fori_loop(0, steps, step, (params, tx.init(params)))[0]
-
-
 def _start(r: jax.Array, scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> tuple[Any, Any]:
     """The weights and Adam state attempt ``r`` starts from (``plan_scenario``),
     all from the weights of ``fold_in(key, r)``: r = 0 those random weights,
-    or with ``fit_steps > 0`` MFP's plan (the output layer zeroed, then
-    fitted to it, ``_fit_to_mfp``); r = 1 the neutral plan
-    (``_neutral``); r >= 2 the random weights. (r < 0, a warm attempt, takes
-    r = 0's shapes.) Only attempt 0 runs the fit: a ``cond``, which
-    ``lax.map`` and the attempts' ``while_loop`` skip elsewhere (under
-    ``vmap`` every attempt pays for it)."""
-    fit = cfg.optimiser.fit_steps > 0
-    neutral = (r == 1) | ((r == 0) & fit)
+    or with ``pull > 0`` the neutral plan (pulled toward MFP's, ``_optimise``);
+    r = 1 the neutral plan (``_neutral``); r >= 2 the random weights. (r < 0,
+    a warm attempt, takes r = 0's shapes.)"""
+    neutral = (r == 1) | ((r == 0) & (cfg.optimiser.pull > 0))
     params, _ = _init(scenario, cfg, jax.random.fold_in(key, jnp.maximum(r, 0)), neutral)
-    if fit:  # not for a warm attempt (r < 0): its weights are the warm start's
-        params = jax.lax.cond(r == 0, lambda p: _fit_to_mfp(p, scenario, cfg), lambda p: p, params)
     return params, optimiser(cfg).init(params)
+
+
+def _pull_target(
+    r: jax.Array, scenario: Scenario, cfg: PlannerConfig
+) -> tuple[jax.Array, jax.Array]:
+    """(weight (), target (N+1, 2) [m]) of attempt ``r``'s pull: for r = 0
+    with ``pull > 0`` the best MFP candidate's positions (``frenet``: feasible
+    first, then the lowest U_total) in the planner's frame
+    (``objective.shift``), else weight 0. A ``cond``, so that ``lax.map``
+    and the attempts' ``while_loop`` run MFP only for attempt 0 (under
+    ``vmap`` every attempt pays for it)."""
+    o = cfg.optimiser
+    shifted, _ = objective.shift(scenario)
+    none = jnp.zeros((scenario.actors.shape[-3], 2), shifted.ego.dtype)
+    if not o.pull > 0:  # no MFP in the program
+        return jnp.zeros((), none.dtype), none
+    on = r == 0
+    target = jax.lax.cond(
+        on, lambda: frenet.best_candidate(shifted, cfg, o.pull_grid).positions, lambda: none
+    )
+    return jnp.where(on, o.pull, 0.0).astype(none.dtype), target
 
 
 def better(
@@ -137,11 +128,20 @@ def _optimise(
     cfg: PlannerConfig,
     differentiable: bool = False,
     budget: jax.Array | int | None = None,
+    pull: tuple[jax.Array, jax.Array] | None = None,
 ) -> Plan:
     """Up to K Adam steps from ``params``; keeps the best iterate (``better``).
 
     ``budget``: at most this many steps (a traced () int32 <= K; default K),
     so that a warm replan's few steps and a plan's K share one program.
+
+    ``pull``: (weight (), target (N+1, 2) [m] in the planner's frame): the
+    gradient steps also descend weight (1 - k / pull_steps) times the squared
+    distance [m^2], summed over the horizon, between the rollout and
+    ``target`` (a continuation: from the start toward the target, fading to
+    the plain objective by step ``pull_steps``, which the early stop waits
+    for when the weight is > 0). Iterates are kept, and the early stop
+    judged, on the plain objective.
 
     Stops early once the best loss has improved by less than ``tol`` (relative)
     over the last ``patience`` steps, so under ``lax.map`` a converged
@@ -154,11 +154,17 @@ def _optimise(
     o = cfg.optimiser
     budget = o.iters if budget is None else budget
 
+    weight, target = (0.0, None) if pull is None else pull
+    pulled_for = jnp.where(weight > 0, o.pull_steps, 0)
+
     def evaluate(p, it, probes=None):
         out, sown = objective.rollout_sown(p, shifted, cfg, probes)
         feasible = metrics.is_feasible(out.positions, shifted, cfg)
         best = _Best(p, out.positions, out.attention, out.loss, out.u_total, feasible, it)
-        return out.loss, (best, sown)
+        if pull is None:
+            return out.loss, (best, sown)
+        fade = weight * jnp.maximum(0.0, 1.0 - it / o.pull_steps)
+        return out.loss + fade * jnp.sum((out.positions - target) ** 2), (best, sown)
 
     def grad(p, it):
         if differentiable:  # plain autodiff: the deferred gradient's stop_gradient would
@@ -171,11 +177,11 @@ def _optimise(
 
     def running(carry):
         it, _, _, _, _, anchor, since = carry
-        return (it < budget) & (since < o.patience)
+        return (it < budget) & ((since < o.patience) | (it < pulled_for))
 
     def step(carry):
         it, p, s, best, history, anchor, since = carry
-        (loss, (new, _)), grads = grad(p, it)
+        (_, (new, _)), grads = grad(p, it)
         best = keep(new, best)
         # converged: the best (feasible) loss moved less than tol in `patience` steps
         moved = best.feasible != anchor[1]
@@ -183,7 +189,7 @@ def _optimise(
         anchor = _pick(moved, (best.loss, best.feasible), anchor)
         since = jnp.where(moved, 0, since + 1)
         updates, s = tx.update(grads, s, p)
-        history = history.at[it].set(loss)
+        history = history.at[it].set(new.loss)
         return it + 1, optax.apply_updates(p, updates), s, best, history, anchor, since
 
     _, (worst, _) = jax.eval_shape(evaluate, params, jnp.int32(0))
@@ -246,11 +252,13 @@ def plan_scenario(
 
     Optimises from ``starts`` initialisations, and while no iterate is
     feasible from more, up to ``1 + restarts`` in all, keeping the best plan
-    (feasible first, then the lower objective). Attempt 0 starts from the
-    random weights of ``fold_in(key, 0)`` (with ``fit_steps``: from the best
-    MFP candidate, the network fitted to it), attempt 1 from the neutral plan
-    (``_neutral``: the middle of every window, lane- and speed-keeping), the
-    others from the random weights of ``fold_in(key, r)`` (``_start``).
+    (feasible first, then the lower objective). Attempts 0 and 1 start from
+    the neutral plan (``_neutral``: the middle of every window, lane- and
+    speed-keeping) of the weights of ``fold_in(key, r)``, attempt 0 pulled
+    toward the best MFP candidate's plan for its first ``pull_steps`` steps
+    (``_pull_target``; with ``pull = 0`` attempt 0 is the random weights
+    instead), the others from the random weights of ``fold_in(key, r)``
+    (``_start``).
 
     With ``warm`` on, a warm attempt (``warm.iters`` steps from its weights)
     comes first, and the attempts from scratch follow only when its plan is
@@ -263,12 +271,14 @@ def plan_scenario(
 
     def attempt(r):
         params, opt_state = _start(r, scenario, cfg, key)
+        pull = _pull_target(r, scenario, cfg) if o.pull > 0 else None
         if warm is None:
-            return _optimise(params, opt_state, scenario, cfg).replace(attempts=r + 1)
+            return _optimise(params, opt_state, scenario, cfg, pull=pull).replace(attempts=r + 1)
         hot = warm.on & (r < 0)
         params, opt_state = _pick(hot, (warm.params, warm.opt_state), (params, opt_state))
         budget = jnp.where(hot, warm.iters, o.iters)
-        return _optimise(params, opt_state, scenario, cfg, budget=budget).replace(attempts=r + 1)
+        out = _optimise(params, opt_state, scenario, cfg, budget=budget, pull=pull)
+        return out.replace(attempts=r + 1)
 
     def needed(carry):
         r, plan, held = carry

@@ -2,10 +2,12 @@
 comfort term, early stopping and the safety-gap rule (one rule for every planner)."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from conftest import SMALL, T, constant_speed_actors, traffic_scenario
 
@@ -121,7 +123,7 @@ def test_early_stop_ends_a_converged_attempt():
 
 
 def test_the_starts_keep_the_best_of_the_random_the_neutral_and_a_second_random_plan():
-    # without the MFP start (fit_steps = 0, as in SMALL) attempt 0 is the key's draw
+    # without the MFP start (pull = 0, as in SMALL) attempt 0 is the key's draw
     sc = SCENARIOS[1]
     two = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, starts=2, restarts=0))
     one = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, restarts=0))
@@ -147,54 +149,89 @@ def test_the_starts_keep_the_best_of_the_random_the_neutral_and_a_second_random_
     assert int(got.steps) == int(best.steps) + int(third.steps)
 
 
-# two starts, MFP's plan and the neutral plan (fit_steps), with a short fit
-FIT = SMALL.replace(
-    optimiser=dataclasses.replace(SMALL.optimiser, starts=2, restarts=0, fit_steps=10)
+# two starts, the neutral plan pulled toward MFP's and the neutral plan
+# (the pull fades over 8 of the 15 steps; a patience of 3 shows the early stop waiting)
+PULL = SMALL.replace(
+    optimiser=dataclasses.replace(
+        SMALL.optimiser, starts=2, restarts=0, pull=1.0, pull_steps=8, patience=3
+    )
 )
 
 
-def _distance(params, shifted, target):
-    """Mean distance [m] between the rollout of ``params`` and ``target``."""
-    out = objective.rollout(params, shifted, FIT)
-    return float(jnp.mean(jnp.linalg.norm(out.positions - target, axis=-1)))
+def _distance(positions, target):
+    """Mean distance [m] between two (N+1, 2) trajectories."""
+    return float(jnp.mean(jnp.linalg.norm(positions - target, axis=-1)))
 
 
-def test_the_first_start_is_the_network_fitted_to_the_best_mfp_candidate():
+@functools.partial(jax.jit, static_argnames=("cfg", "pulled"))
+def _attempt(r, sc, cfg, key, pulled):
+    """Attempt ``r`` of ``plan`` alone, its pull on or off."""
+    params, opt_state = planner._start(r, sc, cfg, key)
+    pull = planner._pull_target(r, sc, cfg) if pulled else None
+    return planner._optimise(params, opt_state, sc, cfg, pull=pull)
+
+
+def test_the_pull_takes_the_first_start_toward_the_best_mfp_candidate():
     from stgjax.baselines import frenet
 
     sc = SCENARIOS[1]
-    shifted, _ = objective.shift(sc)
-    target = frenet.best_candidate(shifted, FIT).positions
-    fitted, _ = planner._start(jnp.int32(0), sc, FIT, jax.random.key(3))
-    # before the fit: the neutral plan of the same weights (the output layer zeroed)
-    unfitted = planner._neutral(
-        planner._init(sc, FIT, jax.random.fold_in(jax.random.key(3), 0))[0], True
-    )
-    before, after = _distance(unfitted, shifted, target), _distance(fitted, shifted, target)
-    # measured: 3.8 m before, 0.27 m after 10 steps
-    assert before > 0.5 and after < 0.2 * before, (before, after)
-    # no fit: attempt 0 is the key's random draw, as without the MFP start
-    draw, _ = planner._start(jnp.int32(0), sc, SMALL, jax.random.key(3))
-    want, _ = planner._init(sc, SMALL, jax.random.fold_in(jax.random.key(3), 0))
+    key = jax.random.key(3)
+    shifted, s0 = objective.shift(sc)
+    target = frenet.best_candidate(shifted, PULL).positions.at[:, 0].add(s0)
+    weight, got_target = planner._pull_target(jnp.int32(0), sc, PULL)
+    assert float(weight) == 1.0
+    np.testing.assert_allclose(got_target[:, 0] + s0, target[:, 0], atol=1e-4)
+    # only attempt 0 is pulled
+    assert float(planner._pull_target(jnp.int32(1), sc, PULL)[0]) == 0.0
+    # attempt 0 starts from the neutral plan of its weights
+    neutral = planner._neutral(planner._init(sc, PULL, jax.random.fold_in(key, 0))[0], True)
+    start, opt_state = planner._start(jnp.int32(0), sc, PULL, key)
+    for a, b in zip(jax.tree.leaves(start), jax.tree.leaves(neutral), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # its first step descends the objective plus the pull: Adam's first moment
+    # after one step is (1 - b1) times the clipped gradient, against plain
+    # autodiff of loss + weight * squared distance
+    one = planner._optimise(start, opt_state, sc, PULL, budget=1, pull=(weight, got_target))
+
+    def pulled_loss(p):
+        out = objective.rollout(p, shifted, PULL)
+        return out.loss + weight * jnp.sum((out.positions - got_target) ** 2)
+
+    def direction(tree):
+        flat = jnp.concatenate([x.ravel() for x in jax.tree.leaves(tree)])
+        return flat / jnp.linalg.norm(flat)
+
+    mu = optax.tree_utils.tree_get(one.opt_state, "mu")
+    want = direction(jax.grad(pulled_loss)(start))
+    np.testing.assert_allclose(direction(mu), want, atol=1e-4)
+    plain = direction(jax.grad(lambda p: objective.rollout(p, shifted, PULL).loss)(start))
+    assert float(jnp.dot(plain, want)) < 0.99  # the pull changes the step
+    # kept and reported on the plain objective: its weights' rollout gives it back
+    pulled = _attempt(jnp.int32(0), sc, PULL, key, True)
+    again = objective.rollout(pulled.params, shifted, PULL)
+    np.testing.assert_allclose(float(pulled.objective), float(again.loss), rtol=1e-5)
+    # the early stop (patience 3) waits for the pull to fade (8 steps); the
+    # same start unpulled stops before (measured: 7 steps)
+    assert int(pulled.steps) >= 8, int(pulled.steps)
+    assert int(_attempt(jnp.int32(0), sc, PULL, key, False).steps) < 8
+    # no pull: attempt 0 is the key's random draw, as without the MFP start
+    draw, _ = planner._start(jnp.int32(0), sc, SMALL, key)
+    want, _ = planner._init(sc, SMALL, jax.random.fold_in(key, 0))
     for a, b in zip(jax.tree.leaves(draw), jax.tree.leaves(want), strict=True):
         np.testing.assert_array_equal(a, b)
 
 
-def test_the_starts_keep_the_better_of_the_mfp_start_and_the_neutral_plan():
+def test_the_starts_keep_the_better_of_the_pulled_start_and_the_neutral_plan():
     sc = SCENARIOS[2]
     key = jax.random.key(0)
-    got = stgjax.plan(sc, FIT, key)
+    got = stgjax.plan(sc, PULL, key)
     assert int(got.attempts) == 2
-    # each start alone: the same optimisation from its weights (replan)
-    singles = []
-    for r in (0, 1):
-        params, opt_state = planner._start(jnp.int32(r), sc, FIT, key)
-        singles.append(stgjax.replan(sc, FIT, params, opt_state))
+    singles = [_attempt(jnp.int32(r), sc, PULL, key, True) for r in (0, 1)]
     assert all(bool(p.feasible) for p in (got, *singles))
     want = min(float(p.objective) for p in singles)
     np.testing.assert_allclose(float(got.objective), want, rtol=1e-3)
     assert int(got.steps) == sum(int(p.steps) for p in singles)
-    # the slot order still changes nothing (MFP's plan is fitted in the
+    # the slot order still changes nothing (MFP's plan is found in the
     # planner's frame, objective.shift)
     perm = np.random.default_rng(1).permutation(sc.max_actors)
     permuted = sc.replace(
@@ -203,19 +240,8 @@ def test_the_starts_keep_the_better_of_the_mfp_start_and_the_neutral_plan():
         actor_valid=sc.actor_valid[:, perm],
         actor_size=sc.actor_size[perm],
     )
-    again = stgjax.plan(permuted, FIT, key)
+    again = stgjax.plan(permuted, PULL, key)
     np.testing.assert_allclose(again.positions, got.positions, rtol=0, atol=1e-6)
-
-
-def test_teacher_forcing_the_network_along_its_own_rollout_gives_the_rollout():
-    # independent steps from the rollout's own states give back its positions:
-    # the finite differences and the step inputs match rollout's
-    sc = SCENARIOS[3]
-    shifted, _ = objective.shift(sc)
-    params, _ = planner._init(sc, FIT, jax.random.key(4))
-    out = objective.rollout(params, shifted, FIT)
-    again = objective.teacher_forced(params, shifted, FIT, out.positions)
-    np.testing.assert_allclose(again, out.positions[1:], atol=1e-4)
 
 
 def test_objective_is_u_total_plus_the_comfort_term():
