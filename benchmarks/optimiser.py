@@ -12,8 +12,9 @@ optimiser steps used (early stop), the median step of the returned iterate,
 and seconds per plan (steady state, the batch split over 2 host devices
 unless XLA_FLAGS says otherwise). ``--study iters`` varies K with early
 stopping off; ``comfort`` compares the comfort choices (the comfort term's
-weight, hard jerk bounds); ``starts`` one to four starts; ``pull`` the start pulled toward MFP's plan
-(``OptimiserConfig.pull``) against random starts; ``converge`` more
+weight, hard jerk bounds); ``starts`` one to four starts; ``pull`` the start
+pulled toward MFP's plan (``OptimiserConfig.pull``) against random starts;
+``converge`` more
 steps per start (the key spread against the time); ``stop`` the early stop's
 patience and tolerance; ``lr`` Adam's learning rate (steps used against plan
 quality); ``model`` the network's size (``MODELS``).
