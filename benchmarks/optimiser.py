@@ -9,14 +9,14 @@ U_total: ``stats.better_share``; with ``--keys`` its range over the keys,
 and the median per-scenario spread of U_total over the keys), median risk,
 discomfort and distance of the feasible plans (the first key's), the
 optimiser steps used (early stop), the median step of the returned iterate,
-and seconds per plan (steady state, the batch split over 2 host devices
-unless XLA_FLAGS says otherwise). ``--study iters`` varies K with early
-stopping off; ``comfort`` compares the comfort choices (the comfort term's
-weight, hard jerk bounds); ``starts`` one to four starts; ``pull`` the start
-pulled toward MFP's plan (``OptimiserConfig.pull``) against random starts;
-``converge`` more
-steps per start (the key spread against the time); ``stop`` the early stop's
-patience and tolerance; ``lr`` Adam's learning rate (steps used against plan
+and seconds per plan (steady state, the least of ``--rounds`` calls, the
+batch split over 2 host devices unless XLA_FLAGS says otherwise).
+``--study iters`` varies K with early stopping off; ``comfort`` compares the
+comfort choices (the comfort term's weight, hard jerk bounds); ``starts`` one
+to four starts; ``pull`` the start pulled toward MFP's plan
+(``OptimiserConfig.pull``) against random starts; ``converge`` more steps per
+start (the key spread against the time); ``stop`` the early stop's patience
+and tolerance; ``lr`` Adam's learning rate (steps used against plan
 quality); ``model`` the network's size (``MODELS``).
 Prints a Markdown table per study."""
 
@@ -80,7 +80,7 @@ def mfp_scores(batches, cfg):
     return out
 
 
-def row(label: str, cfg, batches, mfp, keys) -> list[str]:
+def row(label: str, cfg, batches, mfp, keys, rounds: int = 1) -> list[str]:
     import stgjax
     from stgjax import parallel, potentials, stats
 
@@ -92,9 +92,12 @@ def row(label: str, cfg, batches, mfp, keys) -> list[str]:
         for d, b in batches.items():
             fn, args, finish = parallel.prepare(b, cfg, key, None, "map")
             compiled = compiled or fn.lower(*args).compile()  # same shapes for every density
-            t0 = time.perf_counter()
-            plans = jax.block_until_ready(finish(compiled(*args)))
-            wall += time.perf_counter() - t0
+            walls = []
+            for _ in range(rounds):  # the least of the rounds: the machine's noise only adds
+                t0 = time.perf_counter()
+                plans = jax.block_until_ready(finish(compiled(*args)))
+                walls.append(time.perf_counter() - t0)
+            wall += min(walls)
             n += b.ego.shape[0]
             ev = jax.vmap(stgjax.evaluate, in_axes=(0, 0, None))(plans.positions, b, cfg)
             u = jax.vmap(potentials.u_total, in_axes=(0, 0, None))(plans.positions, b, cfg)
@@ -153,6 +156,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--study", default="iters,comfort")
     ap.add_argument(
         "--keys", default="", help="comma list of planner PRNG keys (default: the seed alone)"
+    )
+    ap.add_argument(
+        "--rounds", type=int, default=1, help="timed calls per batch; s per plan is the least"
     )
     args = ap.parse_args(argv)
     if args.seed == 0:
@@ -216,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
             (2, 1.0, 10, opt.pull_grid),
             (2, 10.0, 10, opt.pull_grid),
             (2, 0.3, 25, opt.pull_grid),
-            *((2, 1.0, 20, MFPConfig(**g)) for g in PULL_GRIDS),
+            *((2, opt.pull, opt.pull_steps, MFPConfig(**g)) for g in PULL_GRIDS),
         )
     ]
     studies["converge"] = [
@@ -259,7 +265,10 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.study.split(","):
         print(f"### {name}\n\n{HEADER}\n|{'---|' * 11}")
         for label, cfg in studies[name]:
-            print("| " + " | ".join(row(label, cfg, batches, mfp, keys)) + " |", flush=True)
+            print(
+                "| " + " | ".join(row(label, cfg, batches, mfp, keys, args.rounds)) + " |",
+                flush=True,
+            )
         print()
     return 0
 

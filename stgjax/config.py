@@ -169,15 +169,19 @@ class OptimiserConfig:
         weights of ``fold_in(key, r)``. One start leaves the plan to the luck
         of the key (median high-density U_total 125-141 over four keys on 30
         SUMO scenarios of seed 7).
-      pull: > 0 (default 1.0) [1/m^2]: the first start's steps also descend
+      pull: > 0 (default 0.3) [1/m^2]: the first start's steps also descend
         this weight, fading linearly to 0 over ``pull_steps`` steps, times the
         squared distance [m^2] summed over the horizon between the rollout and
         the best MFP candidate (``baselines.frenet``): a continuation from
         the neutral plan toward MFP's, judged on the plain objective. Every
         key starts from the same plan, so the key moves the result less than
-        a start fitted to MFP's plan did. 0: no such start, no MFP in the
-        program.
-      pull_steps: the steps over which the pull fades (default 20); the
+        the start fitted to MFP's plan did (the default before). Chosen on
+        the tuning seeds 5 and 7 (``benchmarks/RESULTS.md``, "The start
+        pulled toward MFP's plan"): of weights 0.3-10 over 10-25 steps, 0.3
+        over 25 had the smallest key spread in every density but one and beat
+        MFP in >= 70% of the scenarios per density for every key. 0: no such
+        start, no MFP in the program.
+      pull_steps: the steps over which the pull fades (default 25); the
         early stop waits for them.
       pull_grid: the MFP candidate grid of that start (``MFPConfig``; MFP's
         own by default).
@@ -191,8 +195,8 @@ class OptimiserConfig:
     clip_norm: float = 10.0
     restarts: int = 2
     starts: int = 2
-    pull: float = 1.0
-    pull_steps: int = 20
+    pull: float = 0.3
+    pull_steps: int = 25
     pull_grid: MFPConfig = MFPConfig()
     patience: int = 10
     tol: float = 1e-3
