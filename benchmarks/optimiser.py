@@ -161,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
         "--rounds", type=int, default=1, help="timed calls per batch; s per plan is the least"
     )
     args = ap.parse_args(argv)
+    if args.rounds < 1:
+        ap.error(f"--rounds {args.rounds}: give at least 1 timed call per batch")
     if args.seed == 0:
         print("note: seed 0 is the benchmark's seed; tune on another", file=sys.stderr)
     from stgjax.config import MFPConfig
