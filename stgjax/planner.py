@@ -77,17 +77,15 @@ def _start(r: jax.Array, scenario: Scenario, cfg: PlannerConfig, key: jax.Array)
 def _pull_target(
     r: jax.Array, scenario: Scenario, cfg: PlannerConfig
 ) -> tuple[jax.Array, jax.Array]:
-    """(weight (), target (N+1, 2) [m]) of attempt ``r``'s pull: for r = 0
-    with ``pull > 0`` the best MFP candidate's positions (``frenet``: feasible
-    first, then the lowest U_total) in the planner's frame
-    (``objective.shift``), else weight 0. A ``cond``, so that ``lax.map``
-    and the attempts' ``while_loop`` run MFP only for attempt 0 (under
-    ``vmap`` every attempt pays for it)."""
+    """(weight (), target (N+1, 2) [m]) of attempt ``r``'s pull (``pull > 0``):
+    for r = 0 the best MFP candidate's positions (``frenet``: feasible first,
+    then the lowest U_total) in the planner's frame (``objective.shift``),
+    else weight 0. A ``cond``, so that ``lax.map`` and the attempts'
+    ``while_loop`` run MFP only for attempt 0 (under ``vmap`` every attempt
+    pays for it)."""
     o = cfg.optimiser
     shifted, _ = objective.shift(scenario)
     none = jnp.zeros((scenario.actors.shape[-3], 2), shifted.ego.dtype)
-    if not o.pull > 0:  # no MFP in the program
-        return jnp.zeros((), none.dtype), none
     on = r == 0
     target = jax.lax.cond(
         on, lambda: frenet.best_candidate(shifted, cfg, o.pull_grid).positions, lambda: none
@@ -271,7 +269,7 @@ def plan_scenario(
 
     def attempt(r):
         params, opt_state = _start(r, scenario, cfg, key)
-        pull = _pull_target(r, scenario, cfg) if o.pull > 0 else None
+        pull = _pull_target(r, scenario, cfg) if o.pull > 0 else None  # else no MFP
         if warm is None:
             return _optimise(params, opt_state, scenario, cfg, pull=pull).replace(attempts=r + 1)
         hot = warm.on & (r < 0)

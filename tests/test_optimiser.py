@@ -5,6 +5,7 @@ import dataclasses
 import functools
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -158,11 +159,6 @@ PULL = SMALL.replace(
 )
 
 
-def _distance(positions, target):
-    """Mean distance [m] between two (N+1, 2) trajectories."""
-    return float(jnp.mean(jnp.linalg.norm(positions - target, axis=-1)))
-
-
 @functools.partial(jax.jit, static_argnames=("cfg", "pulled"))
 def _attempt(r, sc, cfg, key, pulled):
     """Attempt ``r`` of ``plan`` alone, its pull on or off."""
@@ -198,7 +194,7 @@ def test_the_pull_takes_the_first_start_toward_the_best_mfp_candidate():
         return out.loss + weight * jnp.sum((out.positions - got_target) ** 2)
 
     def direction(tree):
-        flat = jnp.concatenate([x.ravel() for x in jax.tree.leaves(tree)])
+        flat = jax.flatten_util.ravel_pytree(tree)[0]
         return flat / jnp.linalg.norm(flat)
 
     mu = optax.tree_utils.tree_get(one.opt_state, "mu")
