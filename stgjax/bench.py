@@ -68,14 +68,17 @@ class BenchConfig:
     keys: tuple[int, ...] | None = (
         None  # planner PRNG keys (None: the seed); the first is Table II's
     )
+    # OptimiserConfig.start_seed values (None: the config's); the first is Table II's
+    start_seeds: tuple[int, ...] | None = None
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> BenchConfig:
-        names = {f.name for f in dataclasses.fields(cls)} - {"figures", "densities", "keys"}
+        lists = {"keys", "start_seeds"}
+        names = {f.name for f in dataclasses.fields(cls)} - {"figures", "densities", *lists}
         return cls(
             **{k: getattr(args, k) for k in names},
+            **{k: tuple(getattr(args, k)) if getattr(args, k) else None for k in lists},
             densities=tuple(args.densities),
-            keys=tuple(args.keys) if args.keys else None,
             figures=not args.no_figures,
         )
 
@@ -83,6 +86,8 @@ class BenchConfig:
         import stgjax
 
         cfg = stgjax.PlannerConfig(virtual_nodes=self.virtual_nodes)
+        if self.start_seeds:
+            cfg = _seeded(cfg, self.start_seeds[0])
         return cfg.replace(iters=self.iters) if self.iters else cfg
 
 
@@ -192,17 +197,22 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
     per_all["MFP"]["feasible"] &= np.asarray(mfp_plans.found)
     results, per_scenario, failures = _per_density(batches, per_all)
     statistics = stats.report(per_scenario, SCORES, ("MFP", "SL2015"))
-    spread = None
+    spread, seed_spread, phase = None, None, "metrics"
     if len(keys) > 1:
+        clock.done(phase, f"STG: planning again with keys {', '.join(map(str, keys[1:]))}", "keys")
+        positions = [again(jax.random.key(k)).positions for k in keys[1:]]
+        spread, phase = _spread(batches, all_sc, cfg, per_all, positions), "keys"
+    seeds = bc.start_seeds or ()
+    if len(seeds) > 1:
         clock.done(
-            "metrics", f"STG: planning again with keys {', '.join(map(str, keys[1:]))}", "keys"
+            phase,
+            f"STG: planning again with start seeds {', '.join(map(str, seeds[1:]))} (a compile "
+            "each)",
+            "start_seeds",
         )
-        spread = _key_spread(batches, all_sc, cfg, per_all, again, keys)
-    clock.done(
-        "keys" if spread else "metrics",
-        f"drawing the figures into {bc.out}" if bc.figures else None,
-        "figures",
-    )
+        positions = [_with_start_seed(all_sc, cfg, key, s).positions for s in seeds[1:]]
+        seed_spread, phase = _spread(batches, all_sc, cfg, per_all, positions), "start_seeds"
+    clock.done(phase, f"drawing the figures into {bc.out}" if bc.figures else None, "figures")
     if bc.figures and jax.process_index() == 0:
         figures(Path(bc.out), batches, all_sc, plans, mfp_plans, per_scenario, failures)
     clock.done("figures")
@@ -223,6 +233,7 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
             "densities": list(bc.densities),
             "seed": bc.seed,
             "keys": list(keys),
+            "start_seeds": list(seeds or (cfg.optimiser.start_seed,)),
             "iters": cfg.optimiser.iters,
             "virtual_nodes": cfg.virtual_nodes,
             "replan_iters": bc.replan_iters,
@@ -231,6 +242,7 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
         "results": results,
         "statistics": statistics,
         "key_spread": spread,
+        "start_seed_spread": seed_spread,
         "timing": dict(timing, phases_s=clock.phases),
         "paper": PAPER,
         "stg_failures": failures,
@@ -238,11 +250,25 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
     }
 
 
-def _key_spread(batches, all_sc, cfg, per_all, again, keys) -> dict:
-    """``stats.key_spread`` per density: STG planned with every key."""
+def _seeded(cfg, seed: int):
+    """``cfg`` with ``OptimiserConfig.start_seed = seed``."""
+    return cfg.replace(optimiser=dataclasses.replace(cfg.optimiser, start_seed=seed))
+
+
+def _with_start_seed(all_sc, cfg, key, seed: int):
+    """STG's plans of every scenario with ``OptimiserConfig.start_seed = seed``."""
+    from stgjax import parallel
+
+    return parallel.plan_batch(all_sc, _seeded(cfg, seed), key)
+
+
+def _spread(batches, all_sc, cfg, per_all, positions: list) -> dict:
+    """``stats.key_spread`` per density: Table II's STG plans and STG planned
+    again with each of ``positions`` ((n, N+1, 2) [m] each: another key or
+    start seed)."""
     u, ok = [per_all["STG"]["u_total"]], [per_all["STG"]["feasible"]]
-    for k in keys[1:]:
-        m = bench_plan.metrics_table(again(jax.random.key(k)).positions, all_sc, cfg)
+    for p in positions:
+        m = bench_plan.metrics_table(p, all_sc, cfg)
         u.append(m["u_total"])
         ok.append(m["feasible"])
     u, ok = np.stack(u), np.stack(ok)
@@ -274,7 +300,14 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--keys", default=None,
         help="comma list of planner PRNG keys: STG is planned with each and the report gives "
-        "the spread per scenario (the first key's plans make Table II; default: the seed)",
+        "the spread per scenario (the first key's plans make Table II; default: the seed). "
+        "The key draws only the restarts, so only plans that needed one can differ",
+    )  # fmt: skip
+    parser.add_argument(
+        "--start-seeds", default=None,
+        help="comma list of OptimiserConfig.start_seed values (the draw of the starts' weights): "
+        "STG is planned with each, one compile each, and the report gives the spread per "
+        "scenario (the first seed's plans make Table II; default: the config's 0)",
     )  # fmt: skip
     parser.add_argument("--densities", default="low,medium,high", help="comma list")
     parser.add_argument(
@@ -319,15 +352,19 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
             parser.error(f"--densities: unknown density {d!r}; use {', '.join(DENSITIES)}")
     if not 0 <= args.seed < 2**32:
         parser.error(f"--seed {args.seed}: must be in [0, 2**32) (the planner's key is 32 bits)")
-    if args.keys is not None:
+    for flag in ("keys", "start_seeds"):
+        given, name = getattr(args, flag), "--" + flag.replace("_", "-")
+        if given is None:
+            continue
         try:
-            args.keys = [int(k) for k in args.keys.split(",") if k.strip()]
+            values = [int(k) for k in given.split(",") if k.strip()]
         except ValueError:
-            parser.error(f"--keys {args.keys!r}: give integers separated by commas, e.g. 0,1,2")
-        if not args.keys:
-            parser.error("--keys: give at least one key, e.g. 0,1,2")
-        if not all(0 <= k < 2**32 for k in args.keys) or len(set(args.keys)) < len(args.keys):
-            parser.error(f"--keys {args.keys}: distinct integers in [0, 2**32)")
+            parser.error(f"{name} {given!r}: give integers separated by commas, e.g. 0,1,2")
+        if not values:
+            parser.error(f"{name}: give at least one, e.g. 0,1,2")
+        if not all(0 <= k < 2**32 for k in values) or len(set(values)) < len(values):
+            parser.error(f"{name} {values}: distinct integers in [0, 2**32)")
+        setattr(args, flag, values)
     if args.n_per_density <= 0:
         parser.error("--n-per-density must be positive")
     if args.iters is not None and args.iters <= 0:

@@ -102,14 +102,18 @@ def markdown(report: dict) -> str:
         stats.markdown(report["statistics"]),
         "",
         *(
-            [
-                "## Key spread",
+            line
+            for title, field, spread in (
+                ("Key", "key", "key_spread"),
+                ("Start-seed", "start_seed", "start_seed_spread"),
+            )
+            if report.get(spread)
+            for line in (
+                f"## {title} spread",
                 "",
-                stats.spread_markdown(report["config"]["keys"], report["key_spread"]),
+                stats.spread_markdown(report["config"][field + "s"], report[spread], title),
                 "",
-            ]
-            if report.get("key_spread")
-            else []
+            )
         ),
         "## Timing",
         "",

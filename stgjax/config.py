@@ -162,13 +162,19 @@ class OptimiserConfig:
       learning_rate: Adam step size.
       clip_norm: global gradient-norm clip applied before Adam.
       restarts: when no iterate is feasible, re-initialise the weights (from
-        ``fold_in(key, r)``) and optimise again, at most this many times.
+        ``fold_in(key, r)``: the caller's key) and optimise again, at most this
+        many times.
       starts: initialisations always optimised, the best plan kept: (1) the
-        neutral plan pulled toward MFP's (``pull``; with ``pull = 0`` the
-        random weights of the key), (2) the neutral plan, (3 on) the random
-        weights of ``fold_in(key, r)``. One start leaves the plan to the luck
-        of the key (median high-density U_total 125-141 over four keys on 30
-        SUMO scenarios of seed 7).
+        neutral plan pulled toward MFP's (``pull``; with ``pull = 0`` random
+        weights), (2) the neutral plan, (3 on) random weights. Their weights
+        are drawn from ``fold_in(key(start_seed), r)``, not from the caller's
+        key, so a plan that one of the starts makes feasible is the same for
+        every key. One start leaves the plan to the luck of the draw (median
+        high-density U_total 125-141 over four keys on 30 SUMO scenarios of
+        seed 7).
+      start_seed: the seed of the starts' weights (default 0). The draw still
+        moves a plan: over start seeds 0, 1, 2 a scenario's U_total spreads a
+        median 0.6-1.5 (``python -m stgjax.bench --start-seeds 0,1,2``).
       pull: > 0 (default 0.3) [1/m^2]: the first start's steps also descend
         this weight, fading linearly to 0 over ``pull_steps`` steps, times the
         squared distance [m^2] summed over the horizon between the rollout and
@@ -195,6 +201,7 @@ class OptimiserConfig:
     clip_norm: float = 10.0
     restarts: int = 2
     starts: int = 2
+    start_seed: int = 0
     pull: float = 0.3
     pull_steps: int = 25
     pull_grid: MFPConfig = MFPConfig()
@@ -212,6 +219,14 @@ class OptimiserConfig:
             or self.starts < 1
         ):
             raise ValueError(f"OptimiserConfig.starts={self.starts!r} must be an int >= 1")
+        if (
+            isinstance(self.start_seed, bool)
+            or not isinstance(self.start_seed, numbers.Integral)
+            or not 0 <= self.start_seed < 2**32
+        ):
+            raise ValueError(
+                f"OptimiserConfig.start_seed={self.start_seed!r} must be an int in [0, 2**32)"
+            )
         if not isinstance(self.restarts, int) or self.restarts < 0:
             raise ValueError(f"OptimiserConfig.restarts={self.restarts} must be an int >= 0")
         if not isinstance(self.pull_grid, MFPConfig):

@@ -10,8 +10,8 @@ over a batch and ``closed_loop.drive`` in receding horizon.
 
 "Online" means there is no training set: each scenario's weights start from
 the same initialisations (``_start``: the neutral plan, pulled toward MFP's
-plan or not, and the key's random draws) and are fitted to that scenario's
-own rollout.
+plan or not, drawn from ``start_seed``, not from the caller's key, which
+draws only the restarts) and are fitted to that scenario's own rollout.
 Replanning warm-starts from the previous weights (``replanning``).
 """
 
@@ -63,14 +63,25 @@ def _init(
     return params, optimiser(cfg).init(params)
 
 
+def _attempt_key(r: jax.Array, cfg: PlannerConfig, key: jax.Array) -> jax.Array:
+    """The key of attempt ``r``'s weights: ``fold_in(key(start_seed), r)`` for
+    the starts (r < ``starts``), so that they are the same whatever the
+    caller's key, and ``fold_in(key, r)`` for the restarts after them."""
+    o = cfg.optimiser
+    impl = jax.random.key_impl(key)
+    seed = jax.random.key_data(jax.random.key(o.start_seed, impl=impl))
+    data = jnp.where(r < o.starts, seed, jax.random.key_data(key))
+    return jax.random.fold_in(jax.random.wrap_key_data(data, impl=impl), jnp.maximum(r, 0))
+
+
 def _start(r: jax.Array, scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> tuple[Any, Any]:
     """The weights and Adam state attempt ``r`` starts from (``plan_scenario``),
-    all from the weights of ``fold_in(key, r)``: r = 0 those random weights,
-    or with ``pull > 0`` the neutral plan (pulled toward MFP's, ``_optimise``);
+    all from the weights of ``_attempt_key``: r = 0 those random weights, or
+    with ``pull > 0`` the neutral plan (pulled toward MFP's, ``_optimise``);
     r = 1 the neutral plan (``_neutral``); r >= 2 the random weights. (r < 0,
     a warm attempt, takes r = 0's shapes.)"""
     neutral = (r == 1) | ((r == 0) & (cfg.optimiser.pull > 0))
-    params, _ = _init(scenario, cfg, jax.random.fold_in(key, jnp.maximum(r, 0)), neutral)
+    params, _ = _init(scenario, cfg, _attempt_key(r, cfg, key), neutral)
     return params, optimiser(cfg).init(params)
 
 
@@ -252,11 +263,12 @@ def plan_scenario(
     feasible from more, up to ``1 + restarts`` in all, keeping the best plan
     (feasible first, then the lower objective). Attempts 0 and 1 start from
     the neutral plan (``_neutral``: the middle of every window, lane- and
-    speed-keeping) of the weights of ``fold_in(key, r)``, attempt 0 pulled
-    toward the best MFP candidate's plan for its first ``pull_steps`` steps
-    (``_pull_target``; with ``pull = 0`` attempt 0 is the random weights
-    instead), the others from the random weights of ``fold_in(key, r)``
-    (``_start``).
+    speed-keeping), attempt 0 pulled toward the best MFP candidate's plan for
+    its first ``pull_steps`` steps (``_pull_target``; with ``pull = 0``
+    attempt 0 is random weights instead), the others from random weights
+    (``_start``). The starts' weights are drawn from ``cfg.optimiser.
+    start_seed``, the restarts' from ``key`` (``_attempt_key``): a plan that
+    a start makes feasible does not depend on ``key``.
 
     With ``warm`` on, a warm attempt (``warm.iters`` steps from its weights)
     comes first, and the attempts from scratch follow only when its plan is
@@ -382,8 +394,9 @@ def plan(
     Args:
       scenario: one ``Scenario`` (no leading axis).
       cfg: the frozen ``PlannerConfig`` (default ``PlannerConfig()``).
-      key: PRNG key; attempt r initialises the weights from ``fold_in(key, r)``
-        (default ``key(0)``; ``_start``).
+      key: PRNG key of the restarts' weights (``fold_in(key, r)``; default
+        ``key(0)``), which run only when no start is feasible: the starts
+        draw theirs from ``cfg.optimiser.start_seed`` (``_attempt_key``).
 
     Returns:
       ``Plan`` with positions (N+1, 2), velocities, attention (N, A), loss,

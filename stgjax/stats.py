@@ -156,11 +156,13 @@ def key_spread(
     )
 
 
-def spread_markdown(keys: list[int], per_density: dict) -> str:
-    """The key-spread table of ``key_spread`` results per density."""
+def spread_markdown(keys: list[int], per_density: dict, what: str = "Key") -> str:
+    """The spread table of ``key_spread`` results per density, over the keys
+    (``what``: "Key") or another draw of the plans ("Start-seed")."""
+    w = what.lower()
     lines = [
-        "| density | median spread of U_total over keys [95% CI] | median U_total per key "
-        "| U_total below MFP per key | better than MFP per key (feasible first) |",
+        f"| density | median spread of U_total over {w}s [95% CI] | median U_total per {w} "
+        f"| U_total below MFP per {w} | better than MFP per {w} (feasible first) |",
         "|---|---|---|---|---|",
     ]
     for density, r in per_density.items():
@@ -168,4 +170,4 @@ def spread_markdown(keys: list[int], per_density: dict) -> str:
         below = ", ".join(f"{b:.0%}" for b in r["below_mfp"])
         better = ", ".join(f"{b:.0%}" for b in r["better_than_mfp"])
         lines.append(f"| {density} | {_span(r['spread'])} | {med} | {below} | {better} |")
-    return f"Keys {', '.join(map(str, keys))}.\n\n" + "\n".join(lines)
+    return f"{what}s {', '.join(map(str, keys))}.\n\n" + "\n".join(lines)

@@ -20,7 +20,7 @@ def quick(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("bench")
     out = subprocess.run(
         [sys.executable, "-m", "stgjax.bench", "--quick", "--json", str(tmp / "b.json"),
-         "--out", str(tmp / "out"), "--cache", str(tmp / "cache")],
+         "--out", str(tmp / "out"), "--cache", str(tmp / "cache"), "--start-seeds", "0,1"],
         capture_output=True, text=True, timeout=1500,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr[-3000:]
@@ -65,6 +65,14 @@ def test_quick_json_matches_the_schema(quick):
         for scores in rows.values():
             assert set(scores) == {"discomfort", "risk", "distance", "u_total"}
     assert "## Statistics" in (tmp / "out" / "report.md").read_text()
+    # --start-seeds 0,1: Table II is start seed 0's, and each density's spread
+    # over the two seeds is the median of |U_total(0) - U_total(1)| (>= 0)
+    assert report["config"]["start_seeds"] == [0, 1]
+    assert report["config"]["planner"]["optimiser"]["start_seed"] == 0
+    assert list(report["start_seed_spread"]) == ["low", "medium", "high"]
+    for r in report["start_seed_spread"].values():
+        assert len(r["better_than_mfp"]) == 2 and r["spread"][0] >= 0
+    assert "## Start-seed spread" in (tmp / "out" / "report.md").read_text()
 
 
 def test_the_plans_are_split_into_calls_of_one_size():

@@ -240,6 +240,32 @@ def test_the_starts_keep_the_better_of_the_pulled_start_and_the_neutral_plan():
     np.testing.assert_allclose(again.positions, got.positions, rtol=0, atol=1e-6)
 
 
+def test_the_starts_draw_from_the_start_seed_and_the_restarts_from_the_key():
+    # SMALL: one start and two restarts; a feasible plan is the same to the bit
+    # for any key (its start's weights come from key(start_seed))
+    sc = SCENARIOS[1]
+    a, b = stgjax.plan(sc, SMALL, jax.random.key(0)), stgjax.plan(sc, SMALL, jax.random.key(5))
+    assert bool(a.feasible) and int(a.attempts) == 1
+    np.testing.assert_array_equal(a.positions, b.positions)
+
+    def data(r, cfg, key):
+        return jax.random.key_data(planner._attempt_key(jnp.int32(r), cfg, key))
+
+    def want(seed, r):
+        return jax.random.key_data(jax.random.fold_in(jax.random.key(seed), r))
+
+    seven = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, start_seed=7))
+    key = jax.random.key(5)
+    np.testing.assert_array_equal(data(0, SMALL, key), want(0, 0))
+    np.testing.assert_array_equal(data(0, seven, key), want(7, 0))
+    # the restarts (r >= starts) and the starts beyond the first with starts = 2
+    np.testing.assert_array_equal(data(1, SMALL, key), want(5, 1))
+    np.testing.assert_array_equal(data(2, seven, key), want(5, 2))
+    two = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, starts=2))
+    np.testing.assert_array_equal(data(1, two, key), want(0, 1))
+    np.testing.assert_array_equal(data(2, two, key), want(5, 2))
+
+
 def test_objective_is_u_total_plus_the_comfort_term():
     sc = traffic_scenario(5)
     cfg = SMALL.replace(comfort=0.01)

@@ -88,6 +88,9 @@ def test_limits_reject(kw, field):
         (lambda: stgjax.OptimiserConfig(iters=0), "iters"),
         (lambda: stgjax.OptimiserConfig(iters=2.5), "iters"),
         (lambda: stgjax.OptimiserConfig(starts=0), "starts"),
+        (lambda: stgjax.OptimiserConfig(start_seed=-1), "start_seed"),
+        (lambda: stgjax.OptimiserConfig(start_seed=2**32), "start_seed"),
+        (lambda: stgjax.OptimiserConfig(start_seed=1.0), "start_seed"),
         (lambda: stgjax.OptimiserConfig(pull=-1.0), "pull"),
         (lambda: stgjax.OptimiserConfig(pull=float("nan")), "pull"),
         (lambda: stgjax.OptimiserConfig(pull_steps=0), "pull_steps"),
@@ -171,6 +174,8 @@ def _cli(*args, env=None):
         (["--densities", "low,rush"], "rush"),
         (["--densities", ""], "at least one"),
         (["--seed", str(2**32)], "--seed"),
+        (["--start-seeds", "0,0"], "--start-seeds [0, 0]: distinct"),
+        (["--start-seeds", "0,x"], "--start-seeds '0,x': give integers"),
     ],
 )
 def test_bench_arguments_are_checked_before_any_work(tmp_path, capsys, args, match):
