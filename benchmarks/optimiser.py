@@ -1,13 +1,15 @@
 """Does the online optimisation optimise? K, comfort and jerk studies on tuning scenarios.
 
-    python benchmarks/optimiser.py [--seed 100] [--n 30] [--study iters,comfort] [--keys 0,1,2]
+    python benchmarks/optimiser.py [--seed 100] [--n 30] [--study iters,comfort] [--draws 0,1,2]
 
 On SUMO scenarios of a tuning seed (never the benchmark's seed 0), per
 density: the median U_total (eq. 21) of STG's plans, the share of scenarios
 where STG's plan is better than MFP's (feasible first, then the lower
-U_total: ``stats.better_share``; with ``--keys`` its range over the keys,
-and the median per-scenario spread of U_total over the keys), median risk,
-discomfort and distance of the feasible plans (the first key's), the
+U_total: ``stats.better_share``; with ``--draws`` its range over the draws,
+and the median per-scenario spread of U_total over the draws: draw k plans
+with ``OptimiserConfig.start_seed = k`` and the PRNG key k, one compile
+each), median risk, discomfort and distance of the feasible plans (the
+first draw's), the
 optimiser steps used (early stop), the median step of the returned iterate,
 and seconds per plan (steady state, the least of ``--rounds`` calls, the
 batch split over 2 host devices unless XLA_FLAGS says otherwise).
@@ -15,7 +17,7 @@ batch split over 2 host devices unless XLA_FLAGS says otherwise).
 comfort choices (the comfort term's weight, hard jerk bounds); ``starts`` one
 to four starts; ``pull`` the start pulled toward MFP's plan
 (``OptimiserConfig.pull``) against random starts; ``converge`` more steps per
-start (the key spread against the time); ``stop`` the early stop's patience
+start (the spread over the draws against the time); ``stop`` the early stop's patience
 and tolerance; ``lr`` Adam's learning rate (steps used against plan
 quality); ``model`` the network's size (``MODELS``).
 Prints a Markdown table per study."""
@@ -80,17 +82,18 @@ def mfp_scores(batches, cfg):
     return out
 
 
-def row(label: str, cfg, batches, mfp, keys, rounds: int = 1) -> list[str]:
+def row(label: str, cfg, batches, mfp, draws, rounds: int = 1) -> list[str]:
     import stgjax
     from stgjax import parallel, potentials, stats
 
     per = {d: dict(u=[], ok=[]) for d in batches}
     cells, wall, n = [], 0.0, 0
     extra = {"steps": [], "best": [], "feasible": 0}
-    compiled = None
-    for i, key in enumerate(keys):
+    for i, k in enumerate(draws):
+        drawn = cfg.replace(optimiser=dataclasses.replace(cfg.optimiser, start_seed=k))
+        key, compiled = jax.random.key(k), None
         for d, b in batches.items():
-            fn, args, finish = parallel.prepare(b, cfg, key, None, "map")
+            fn, args, finish = parallel.prepare(b, drawn, key, None, "map")
             compiled = compiled or fn.lower(*args).compile()  # same shapes for every density
             walls = []
             for _ in range(rounds):  # the least of the rounds: the machine's noise only adds
@@ -106,7 +109,7 @@ def row(label: str, cfg, batches, mfp, keys, rounds: int = 1) -> list[str]:
             extra["feasible"] += int(np.sum(ev.feasible))
             extra["steps"] += np.asarray(plans.steps).tolist()
             extra["best"] += np.asarray(plans.best_iter).tolist()
-            if i == 0:  # the first key's plans for the medians
+            if i == 0:  # the first draw's plans for the medians
                 ok = np.asarray(ev.feasible)
                 risk, disc, dist = (
                     np.median(np.asarray(x)[ok]) for x in (ev.risk, ev.discomfort, ev.distance)
@@ -119,8 +122,8 @@ def row(label: str, cfg, batches, mfp, keys, rounds: int = 1) -> list[str]:
         better = [
             stats.better_share(x, f, mfp[d]["u"], mfp[d]["ok"]) for x, f in zip(u, ok, strict=True)
         ]
-        wins.append(f"{min(better):.0%}" + (f"-{max(better):.0%}" if len(keys) > 1 else ""))
-        spreads.append(f"{np.median(u.max(0) - u.min(0)):.2f}" if len(keys) > 1 else "-")
+        wins.append(f"{min(better):.0%}" + (f"-{max(better):.0%}" if len(draws) > 1 else ""))
+        spreads.append(f"{np.median(u.max(0) - u.min(0)):.2f}" if len(draws) > 1 else "-")
     return [
         label,
         f"{extra['feasible']}/{n}",
@@ -136,7 +139,7 @@ def row(label: str, cfg, batches, mfp, keys, rounds: int = 1) -> list[str]:
 
 HEADER = (
     "| choice | STG feasible | median U_total (low / medium / high) | STG better than MFP "
-    "(feasible first; range over keys) | U_total spread over keys (median) "
+    "(feasible first; range over draws) | U_total spread over draws (median) "
     "| low: risk / discomfort / distance | medium | high | steps used (mean) "
     "| best_iter (median) | s per plan |"
 )
@@ -155,8 +158,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, default=30, help="scenarios per density")
     ap.add_argument("--study", default="iters,comfort")
     ap.add_argument(
-        "--keys", default="", help="comma list of planner PRNG keys (default: the seed alone)"
-    )
+        "--draws", default="",
+        help="comma list: draw k plans with start_seed k and PRNG key k (default: the seed alone)",
+    )  # fmt: skip
     ap.add_argument(
         "--rounds", type=int, default=1, help="timed calls per batch; s per plan is the least"
     )
@@ -170,9 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     base = stgjax.PlannerConfig()
     batches = scenarios(args.seed, args.n)
     mfp = mfp_scores(batches, base)
-    keys = [jax.random.key(int(k)) for k in args.keys.split(",") if k.strip()] or [
-        jax.random.key(args.seed)
-    ]
+    draws = [int(k) for k in args.draws.split(",") if k.strip()] or [args.seed]
     mu = [np.median(mfp[d]["u"][mfp[d]["ok"]]) for d in DENSITIES]
     print(f"seed {args.seed}, {args.n} scenarios per density, {jax.device_count()} devices")
     print(f"MFP median U_total (low / medium / high): {' / '.join(f'{x:.1f}' for x in mu)}")
@@ -268,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"### {name}\n\n{HEADER}\n|{'---|' * 11}")
         for label, cfg in studies[name]:
             print(
-                "| " + " | ".join(row(label, cfg, batches, mfp, keys, args.rounds)) + " |",
+                "| " + " | ".join(row(label, cfg, batches, mfp, draws, args.rounds)) + " |",
                 flush=True,
             )
         print()

@@ -20,8 +20,9 @@ What a step decides, in order:
    is derived anew from the scene and executed; no plan is made.
 2. **Replan due** (no plan yet, or ``execute`` steps of it executed): STG
    replans warm from the previous weights (``replan_iters`` steps) and plans
-   from scratch (all of ``cfg``'s iterations, a fresh key) when the warm plan
-   is infeasible, in one compiled program (``replanning.plan_warm``); ``"MFP"`` and a user's
+   from scratch (all of ``cfg``'s iterations: the starts of
+   ``cfg.optimiser.start_seed``, and a fresh key for any restart) when the
+   warm plan is infeasible, in one compiled program (``replanning.plan_warm``); ``"MFP"`` and a user's
    function ``Scenario -> (N+1, 2)`` plan from scratch. The plan goes
    through ``safeguard``: an infeasible plan is never executed.
 3. Otherwise the next step of the plan being executed.
@@ -168,7 +169,8 @@ class State:
     """The controller between two steps (a pytree; ``Controller.init``).
 
     Attributes:
-      key: PRNG key of STG's plans from scratch.
+      key: PRNG key of the restarts of STG's plans from scratch (their
+        starts draw from ``cfg.optimiser.start_seed``).
       params, opt_state: the last STG plan's weights and Adam state (None
         before the first, and for other planners): the warm start.
       plan: (N+1, 2) the positions being executed, row 0 where it was made
@@ -267,7 +269,8 @@ class Controller:
         return p if isinstance(p, str) else getattr(p, "__name__", "custom")
 
     def init(self, key: jax.Array | int | None = None) -> State:
-        """The state before the first step; ``key`` seeds STG's plans from scratch."""
+        """The state before the first step; ``key`` seeds the restarts of STG's
+        plans from scratch."""
         return State(key=checks.default_key(key))
 
     def _plan(self, state: State, scene: Scenario) -> tuple[State, jax.Array, jax.Array, bool]:

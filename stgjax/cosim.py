@@ -123,7 +123,7 @@ def run(
         ``Scenario`` to (N+1, 2) positions.
       cfg: the planner's config (default ``PlannerConfig()``).
       cc: the run's ``CosimConfig``.
-      key: PRNG key of STG's plans from scratch.
+      key: PRNG key of the restarts of STG's plans from scratch.
       predictor: ``predict.Predictor``, ``(sd (n, 2), speed (n,), accel (n,),
         horizon, dt) -> (N+1, n, 2)``; by default the measured acceleration held
         for 2 s (``predict.held_acceleration``). The acceleration is measured

@@ -179,8 +179,10 @@ def test_the_pull_takes_the_first_start_toward_the_best_mfp_candidate():
     np.testing.assert_allclose(got_target[:, 0] + s0, target[:, 0], atol=1e-4)
     # only attempt 0 is pulled
     assert float(planner._pull_target(jnp.int32(1), sc, PULL)[0]) == 0.0
-    # attempt 0 starts from the neutral plan of its weights
-    neutral = planner._neutral(planner._init(sc, PULL, jax.random.fold_in(key, 0))[0], True)
+    # attempt 0 starts from the neutral plan of its weights, those of the start
+    # seed (0), whatever the key
+    seeded = jax.random.fold_in(jax.random.key(0), 0)
+    neutral = planner._neutral(planner._init(sc, PULL, seeded)[0], True)
     start, opt_state = planner._start(jnp.int32(0), sc, PULL, key)
     for a, b in zip(jax.tree.leaves(start), jax.tree.leaves(neutral), strict=True):
         np.testing.assert_array_equal(a, b)
@@ -207,12 +209,12 @@ def test_the_pull_takes_the_first_start_toward_the_best_mfp_candidate():
     again = objective.rollout(pulled.params, shifted, PULL)
     np.testing.assert_allclose(float(pulled.objective), float(again.loss), rtol=1e-5)
     # the early stop (patience 3) waits for the pull to fade (8 steps); the
-    # same start unpulled stops before (measured: 7 steps)
+    # same start unpulled stops before (measured: 5 steps; the pulled one 10)
     assert int(pulled.steps) >= 8, int(pulled.steps)
     assert int(_attempt(jnp.int32(0), sc, PULL, key, False).steps) < 8
-    # no pull: attempt 0 is the key's random draw, as without the MFP start
+    # no pull: attempt 0 is the start seed's random draw, as without the MFP start
     draw, _ = planner._start(jnp.int32(0), sc, SMALL, key)
-    want, _ = planner._init(sc, SMALL, jax.random.fold_in(key, 0))
+    want, _ = planner._init(sc, SMALL, seeded)
     for a, b in zip(jax.tree.leaves(draw), jax.tree.leaves(want), strict=True):
         np.testing.assert_array_equal(a, b)
 
