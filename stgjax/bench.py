@@ -296,7 +296,9 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--iters", type=int, default=None, help="optimiser steps K (None: PlannerConfig's 30)"
     )
-    parser.add_argument("--seed", type=int, default=0, help="scenario and planner seed")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="scenario seed, and the planner's key (its restarts)"
+    )
     parser.add_argument(
         "--keys", default=None,
         help="comma list of planner PRNG keys: STG is planned with each and the report gives "

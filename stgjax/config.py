@@ -174,7 +174,8 @@ class OptimiserConfig:
         seed 7).
       start_seed: the seed of the starts' weights (default 0). The draw still
         moves a plan: over start seeds 0, 1, 2 a scenario's U_total spreads a
-        median 0.6-1.5 (``python -m stgjax.bench --start-seeds 0,1,2``).
+        median 0.4-1.8 by density on the bench's seeds 0 and 11 (``python -m
+        stgjax.bench --start-seeds 0,1,2``).
       pull: > 0 (default 0.3) [1/m^2]: the first start's steps also descend
         this weight, fading linearly to 0 over ``pull_steps`` steps, times the
         squared distance [m^2] summed over the horizon between the rollout and

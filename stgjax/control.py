@@ -22,8 +22,9 @@ What a step decides, in order:
    replans warm from the previous weights (``replan_iters`` steps) and plans
    from scratch (all of ``cfg``'s iterations: the starts of
    ``cfg.optimiser.start_seed``, and a fresh key for any restart) when the
-   warm plan is infeasible, in one compiled program (``replanning.plan_warm``); ``"MFP"`` and a user's
-   function ``Scenario -> (N+1, 2)`` plan from scratch. The plan goes
+   warm plan is infeasible, in one compiled program
+   (``replanning.plan_warm``); ``"MFP"`` and a user's function
+   ``Scenario -> (N+1, 2)`` plan from scratch. The plan goes
    through ``safeguard``: an infeasible plan is never executed.
 3. Otherwise the next step of the plan being executed.
 

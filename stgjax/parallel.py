@@ -55,10 +55,10 @@ def plan_batch(
 ) -> Plan:
     """Plans a batch of scenarios (leading axis n) in one jit-compiled call.
 
-    Every scenario starts from the same initial weights (``cfg.optimiser.
-    start_seed``; ``key`` draws the restarts), so the result equals a loop of
-    ``plan(scenarios[i], cfg, key)``. The batch is
-    split over ``devices`` local devices (default: all) with ``shard_map``;
+    Every scenario starts from the same initial weights (those of
+    ``cfg.optimiser.start_seed``; ``key`` draws the restarts), so the result
+    equals a loop of ``plan(scenarios[i], cfg, key)``. The batch is split
+    over ``devices`` local devices (default: all) with ``shard_map``;
     each device runs its share with ``lax.map`` (``mode="map"``, fastest on
     CPU) or ``jax.vmap`` (``mode="vmap"``, better on accelerators).
 
