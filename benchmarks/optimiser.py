@@ -9,17 +9,17 @@ U_total: ``stats.better_share``; with ``--draws`` its range over the draws,
 and the median per-scenario spread of U_total over the draws: draw k plans
 with ``OptimiserConfig.start_seed = k`` and the PRNG key k, one compile
 each), median risk, discomfort and distance of the feasible plans (the
-first draw's), the
-optimiser steps used (early stop), the median step of the returned iterate,
-and seconds per plan (steady state, the least of ``--rounds`` calls, the
+first draw's), the optimiser steps used (early stop), the median step of the
+returned iterate, and seconds per plan (steady state, the least of ``--rounds`` calls, the
 batch split over 2 host devices unless XLA_FLAGS says otherwise).
 ``--study iters`` varies K with early stopping off; ``comfort`` compares the
 comfort choices (the comfort term's weight, hard jerk bounds); ``starts`` one
 to four starts; ``pull`` the start pulled toward MFP's plan
-(``OptimiserConfig.pull``) against random starts; ``converge`` more steps per
-start (the spread over the draws against the time); ``stop`` the early stop's patience
-and tolerance; ``lr`` Adam's learning rate (steps used against plan
-quality); ``model`` the network's size (``MODELS``).
+(``OptimiserConfig.pull``) against random starts; ``time`` the default against
+two starts without the MFP start (the paired time ratio); ``converge`` more
+steps per start (the spread over the draws against the time); ``stop`` the
+early stop's patience and tolerance; ``lr`` Adam's learning rate (steps used
+against plan quality); ``model`` the network's size (``MODELS``).
 Prints a Markdown table per study."""
 
 from __future__ import annotations
@@ -228,6 +228,12 @@ def main(argv: list[str] | None = None) -> int:
             (2, 0.3, 25, opt.pull_grid),
             *((2, opt.pull, opt.pull_steps, MFPConfig(**g)) for g in PULL_GRIDS),
         )
+    ]
+    # the default against the default when the reproducibility issue was filed
+    # (two starts, no MFP start): the paired time ratio
+    studies["time"] = [
+        ("2 starts, no MFP start", studies["pull"][0][1]),
+        ("the default", base),
     ]
     studies["converge"] = [
         (
