@@ -10,8 +10,9 @@ and the median per-scenario spread of U_total over the draws: draw k plans
 with ``OptimiserConfig.start_seed = k`` and the PRNG key k, one compile
 each), median risk, discomfort and distance of the feasible plans (the
 first draw's), the optimiser steps used (early stop), the median step of the
-returned iterate, and seconds per plan (steady state, the least of ``--rounds`` calls, the
-batch split over 2 host devices unless XLA_FLAGS says otherwise).
+returned iterate, and seconds per plan (steady state, the least of
+``--rounds`` calls, the batch split over 2 host devices unless XLA_FLAGS says
+otherwise).
 ``--study iters`` varies K with early stopping off; ``comfort`` compares the
 comfort choices (the comfort term's weight, hard jerk bounds); ``starts`` one
 to four starts; ``pull`` the start pulled toward MFP's plan

@@ -132,10 +132,12 @@ def key_spread(
     mfp_u_total: np.ndarray,
     mfp_feasible: np.ndarray,
 ) -> dict:
-    """How much STG's plans depend on the PRNG key, over one density.
+    """How much STG's plans depend on the PRNG key (or on another draw, such
+    as ``OptimiserConfig.start_seed``), over one density.
 
     Args:
-      u_total: (K, n) STG's U_total with each of K keys; feasible: (K, n) bool.
+      u_total: (K, n) STG's U_total with each of K keys (or draws); feasible:
+        (K, n) bool.
       mfp_u_total: (n,) MFP's U_total on the same scenarios; mfp_feasible:
         (n,) bool, whether MFP's plan is feasible.
 
@@ -156,9 +158,10 @@ def key_spread(
     )
 
 
-def spread_markdown(keys: list[int], per_density: dict, what: str = "Key") -> str:
+def spread_markdown(values: list[int], per_density: dict, what: str = "Key") -> str:
     """The spread table of ``key_spread`` results per density, over the keys
-    (``what``: "Key") or another draw of the plans ("Start-seed")."""
+    (``what``: "Key") or another draw of the plans ("Start-seed"), whose
+    ``values`` head the table."""
     w = what.lower()
     lines = [
         f"| density | median spread of U_total over {w}s [95% CI] | median U_total per {w} "
@@ -170,4 +173,4 @@ def spread_markdown(keys: list[int], per_density: dict, what: str = "Key") -> st
         below = ", ".join(f"{b:.0%}" for b in r["below_mfp"])
         better = ", ".join(f"{b:.0%}" for b in r["better_than_mfp"])
         lines.append(f"| {density} | {_span(r['spread'])} | {med} | {below} | {better} |")
-    return f"{what}s {', '.join(map(str, keys))}.\n\n" + "\n".join(lines)
+    return f"{what}s {', '.join(map(str, values))}.\n\n" + "\n".join(lines)
