@@ -13,7 +13,8 @@ first draw's), the optimiser steps used (early stop), the median step of the
 returned iterate, and seconds per plan (steady state, the least of
 ``--rounds`` calls, the batch split over 2 host devices unless XLA_FLAGS says
 otherwise).
-``--study iters`` varies K with early stopping off; ``comfort`` compares the
+``--study iters`` varies K with early stopping off; ``lane`` the weight of
+the lane-keeping term (``PlannerConfig.lane_weight``); ``comfort`` compares the
 comfort choices (the comfort term's weight, hard jerk bounds); ``starts`` one
 to four starts; ``pull`` the start pulled toward MFP's plan
 (``OptimiserConfig.pull``) against random starts; ``time`` the default against
@@ -51,6 +52,10 @@ MODELS = (
 )
 
 
+# the weights of --study lane [1/m^2]
+LANE_WEIGHTS = (0.0, 0.05, 0.2, 0.5, 1.0)
+
+
 # coarser grids than MFP's (3 offsets x 8 speeds x 4 times per lane) for the
 # start pulled toward MFP's plan (--study pull): MFPConfig's arguments
 PULL_GRIDS = (
@@ -85,11 +90,11 @@ def mfp_scores(batches, cfg):
 
 def row(label: str, cfg, batches, mfp, draws, rounds: int = 1) -> list[str]:
     import stgjax
-    from stgjax import parallel, potentials, stats
+    from stgjax import objective, parallel, potentials, stats
 
     per = {d: dict(u=[], ok=[]) for d in batches}
     cells, wall, n = [], 0.0, 0
-    extra = {"steps": [], "best": [], "feasible": 0}
+    extra = {"steps": [], "best": [], "feasible": 0, "offset": []}
     for i, k in enumerate(draws):
         drawn = cfg.replace(optimiser=dataclasses.replace(cfg.optimiser, start_seed=k))
         key, compiled = jax.random.key(k), None
@@ -112,6 +117,8 @@ def row(label: str, cfg, batches, mfp, draws, rounds: int = 1) -> list[str]:
             extra["best"] += np.asarray(plans.best_iter).tolist()
             if i == 0:  # the first draw's plans for the medians
                 ok = np.asarray(ev.feasible)
+                off = jax.vmap(objective.lane_offset)(plans.positions[:, 1:, 1], b)
+                extra["offset"] += np.asarray(off.mean(axis=1)).tolist()
                 risk, disc, dist = (
                     np.median(np.asarray(x)[ok]) for x in (ev.risk, ev.discomfort, ev.distance)
                 )
@@ -132,6 +139,7 @@ def row(label: str, cfg, batches, mfp, draws, rounds: int = 1) -> list[str]:
         " / ".join(wins),
         " / ".join(spreads),
         *cells,
+        f"{np.median(extra['offset']):.2f}",
         f"{np.mean(extra['steps']):.1f}",
         f"{np.median(extra['best']):.0f}",
         f"{wall / n:.3f}",
@@ -141,7 +149,8 @@ def row(label: str, cfg, batches, mfp, draws, rounds: int = 1) -> list[str]:
 HEADER = (
     "| choice | STG feasible | median U_total (low / medium / high) | STG better than MFP "
     "(feasible first; range over draws) | U_total spread over draws (median) "
-    "| low: risk / discomfort / distance | medium | high | steps used (mean) "
+    "| low: risk / discomfort / distance | medium | high "
+    "| lane offset [m] (median of the plans' means) | steps used (mean) "
     "| best_iter (median) | s per plan |"
 )
 
@@ -196,6 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         (f"K = {k}, no early stop", base.replace(optimiser=no_stop).replace(iters=k))
         for k in (5, 10, 30, 100)
     ] + [(f"K = {base.optimiser.iters}, default early stop", base)]
+    studies["lane"] = [(f"lane_weight {w:g}", base.replace(lane_weight=w)) for w in LANE_WEIGHTS]
     studies["comfort"] = [
         (f"comfort {w:g}, no jerk bound", base.replace(comfort=w, jerk_max=None))
         for w in (0.0, 1e-3, 2e-3, 3e-3, 5e-3, 1e-2)
@@ -274,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         for w, n, h, m in MODELS
     ]
     for name in args.study.split(","):
-        print(f"### {name}\n\n{HEADER}\n|{'---|' * 11}")
+        print(f"### {name}\n\n{HEADER}\n|{'---|' * 12}")
         for label, cfg in studies[name]:
             print(
                 "| " + " | ".join(row(label, cfg, batches, mfp, draws, args.rounds)) + " |",

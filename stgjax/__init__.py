@@ -6,10 +6,16 @@ Public API (re-exports only)::
     plan = stgjax.plan(scenario, cfg, jax.random.key(0))
     plans = stgjax.plan_batch(batch, cfg, jax.random.key(0))
     m = stgjax.evaluate(plan.positions, scenario, cfg)
+
+    # closed loop in your own simulator: a template of the road, a scene each step
+    ctrl = stgjax.Controller("STG")            # stgjax.closed_loop_config() by default
+    template = stgjax.road(lane_centers=(-4.0, 0.0, 4.0), lane_width=4.0)
+    state, command = ctrl.step(ctrl.init(0), stgjax.scene_at(template, ego, accel, sd, speed))
 """
 
 from stgjax import (
     baselines,
+    builders,
     closed_loop,
     control,
     frenet,
@@ -17,11 +23,14 @@ from stgjax import (
     parallel,
     planner,
     potentials,
+    predict,
+    safety,
     scenarios,
 )
-from stgjax.builders import index, make_scenario, stack
+from stgjax.builders import index, make_scenario, road, scene_at, stack
 from stgjax.closed_loop import drive
 from stgjax.config import ModelConfig, OptimiserConfig, PlannerConfig, PotentialConfig, Tolerance
+from stgjax.control import Command, Controller, closed_loop_config
 from stgjax.metrics import evaluate
 from stgjax.objective import rollout
 from stgjax.parallel import plan_batch
@@ -30,6 +39,8 @@ from stgjax.replanning import plan_warm, replan
 from stgjax.types import DTT, FSPS, Limits, Metrics, Plan, Scenario, Task
 
 __all__ = [
+    "Command",
+    "Controller",
     "DTT",
     "FSPS",
     "Limits",
@@ -43,7 +54,9 @@ __all__ = [
     "Task",
     "Tolerance",
     "baselines",
+    "builders",
     "closed_loop",
+    "closed_loop_config",
     "control",
     "drive",
     "evaluate",
@@ -58,8 +71,12 @@ __all__ = [
     "plan_batch",
     "planner",
     "potentials",
+    "predict",
     "replan",
+    "road",
     "rollout",
+    "safety",
     "scenarios",
+    "scene_at",
     "stack",
 ]

@@ -1,6 +1,6 @@
 """Host-side builders of scenarios: ``make_scenario`` from plain arrays,
-``stack`` into a batch, ``index`` back out of one, ``scene_at`` from a live
-world's state.
+``stack`` into a batch, ``index`` back out of one, ``road`` (a live
+world's template) and ``scene_at`` from a live world's state.
 
 They run on the host with numpy, pad to the fixed budgets (actors, lanes,
 reference-path vertices) and end with ``Scenario.validate()``.
@@ -130,6 +130,7 @@ def make_scenario(
     sl2015: np.ndarray | None = None,
     horizon: int = 50,
     dt: float = 0.1,
+    instantaneous: bool = True,
     max_actors: int = DEFAULT_MAX_ACTORS,
     max_lanes: int = DEFAULT_MAX_LANES,
     meta: Mapping[str, Any] | None = None,
@@ -157,6 +158,10 @@ def make_scenario(
       sl2015: (N+1, 2) the ego's SUMO trajectory, if there is one.
       horizon: N.
       dt: the time step of the arrays [s] (``PlannerConfig.dt`` must match).
+      instantaneous: True (default) when ``ego``'s speeds are the speeds at
+        k = 0, as a vehicle, CommonRoad or highway-env reports them; False
+        when they are the mean over the last step, as SUMO reports them
+        (``Scenario.instantaneous``).
       max_actors: A, the padding budget (>= 20).
       max_lanes: L, the lane padding budget.
       meta: host-side description kept in ``Scenario.meta``.
@@ -173,6 +178,11 @@ def make_scenario(
         raise ValueError(f"max_actors={max_actors} must be >= {MIN_MAX_ACTORS}")
     if not (isinstance(dt, int | float | np.floating) and np.isfinite(dt) and dt > 0):
         raise ValueError(f"dt={dt} must be a positive time step in s")
+    if not isinstance(instantaneous, bool | np.bool_):
+        raise ValueError(
+            f"instantaneous={instantaneous!r} must be a bool: True for the ego's speed at "
+            "k = 0, False for the mean over the last step (SUMO)"
+        )
     n1 = horizon + 1
     ego = _array("ego", ego, (4,))
     actors, actor_speed, actor_size, actor_valid = _actor_arrays(
@@ -210,6 +220,7 @@ def make_scenario(
         sl2015=f32(sl2015_arr),
         sl2015_valid=jnp.asarray(sl2015_valid),
         dt=f32(dt),
+        instantaneous=jnp.asarray(bool(instantaneous)),
         meta=tuple(sorted((meta or {}).items())),
     )
     return scenario.validate()
@@ -248,7 +259,7 @@ def index(batch: Scenario, i: int) -> Scenario:
 def _predict_jit(predictor, horizon: int, dt: float):
     """A predictor, the lateral shift and ``predict.speeds``, jitted for fixed shapes."""
 
-    def go(sd, speed, accel, lateral_speed, lateral_hold):
+    def go(sd, speed, accel, lateral_speed, lateral_hold, lane_centers, lane_valid):
         pred = predictor(sd, speed, accel, horizon, dt)
         a = sd.shape[0]
         if pred.shape != (horizon + 1, a, 2):  # shapes are static: raised while tracing
@@ -257,11 +268,65 @@ def _predict_jit(predictor, horizon: int, dt: float):
                 f"predictor {name} returned shape {pred.shape} for {a} actors; it must "
                 f"return ({horizon + 1}, {a}, 2) = (horizon + 1, actors, (s, d))"
             )
-        shift = predict.lateral_shift(lateral_speed, horizon, dt, lateral_hold)
+        shift = predict.lateral_shift(
+            lateral_speed, horizon, dt, lateral_hold, sd[:, 1], lane_centers, lane_valid
+        )
         pred = pred.at[..., 1].add(shift)
         return pred, predict.speeds(pred, dt)
 
     return jax.jit(go)
+
+
+def road(
+    lane_centers: Sequence[float] = (-3.2, 0.0, 3.2),
+    lane_width: float = 3.2,
+    *,
+    reference_path: frenet.ReferencePath | np.ndarray | None = None,
+    limits: Limits | None = None,
+    ego_size: Sequence[float] = DEFAULT_CAR_SIZE,
+    task: str | int = "DTT",
+    horizon: int = 50,
+    dt: float = 0.1,
+    instantaneous: bool = True,
+    max_actors: int = DEFAULT_MAX_ACTORS,
+    max_lanes: int = DEFAULT_MAX_LANES,
+    meta: Mapping[str, Any] | None = None,
+) -> Scenario:
+    """The template of a live world's scenes (``scene_at``): its road, limits,
+    padding, horizon and what its speeds mean, with no actors and the ego at
+    rest at the path's start on the first lane (``scene_at`` replaces both).
+
+    Args: as ``make_scenario``'s.
+    """
+    path = _path(reference_path)
+    s = np.asarray(path.s)[np.asarray(path.valid)]
+    centres = _array("lane_centers", lane_centers)
+    return make_scenario(
+        [float(s.min()), float(centres.ravel()[0]) if centres.size else 0.0, 0.0, 0.0],
+        ego_size=ego_size,
+        lane_centers=lane_centers,
+        lane_width=lane_width,
+        limits=limits,
+        task=task,
+        reference_path=path,
+        horizon=horizon,
+        dt=dt,
+        instantaneous=instantaneous,
+        max_actors=max_actors,
+        max_lanes=max_lanes,
+        meta=meta,
+    )
+
+
+def _on_path(template: Scenario, s: float) -> None:
+    """A ValueError unless the ego's ``s`` [m] lies on the template's path."""
+    path = template.reference_path
+    arc = np.asarray(path.s)[np.asarray(path.valid)]
+    if not arc.min() <= s <= arc.max():
+        raise ValueError(
+            f"ego s={s:.6g} m lies outside the template's reference path [{arc.min():.6g}, "
+            f"{arc.max():.6g}] m: extend the path (road(reference_path=...)) or keep the ego on it"
+        )
 
 
 def scene_at(
@@ -270,11 +335,11 @@ def scene_at(
     ego_accel: Sequence[float],
     sd: Any,
     speed: Any,
-    accel: Any,
-    size: Any,
-    predictor: predict.Predictor = predict.constant_velocity,
+    accel: Any = None,
+    size: Any = None,
+    predictor: predict.Predictor = predict.held_acceleration(predict.ACCEL_HOLD),
     lateral_speed: Any = None,
-    lateral_hold: float = 0.0,
+    lateral_hold: float = predict.LATERAL_HOLD,
 ) -> Scenario:
     """The planner's scene from a world's state now (for a live simulator).
 
@@ -283,25 +348,36 @@ def scene_at(
     with ``ego_accel`` (2,) [m/s^2], and the ``template.max_actors`` actors
     nearest the ego along s (the others are dropped), predicted over the
     horizon by ``predictor`` (``predict``), their lateral speeds held for
-    ``lateral_hold`` seconds (``predict.lateral_shift``). A slightly negative
-    ego speed (a stopped plan's float round-off) is clamped to 0.
+    ``lateral_hold`` seconds into the lane they head for
+    (``predict.lateral_shift``). The defaults are the closed loop's: the
+    measured acceleration held for ``predict.ACCEL_HOLD`` s and the lateral
+    speed for ``predict.LATERAL_HOLD`` s. A slightly negative ego speed (a
+    stopped plan's float round-off) is clamped to 0. The ego's speed means
+    what the template's does (``Scenario.instantaneous``; ``road``).
 
     Args:
+      template: the road (``road``, or any scenario of it).
       sd: (n, 2) actors' centres (s, d) [m]; speed: (n,) and accel: (n,)
-        along the path [m/s, m/s^2]; size: (n, 2) (length, width) [m];
+        along the path [m/s, m/s^2] (None: 0, as for constant velocity);
+        size: (n, 2) (length, width) [m] (None: 4.5 x 1.8 m each);
       lateral_speed: (n,) d_dot [m/s] (None: 0); lateral_hold: [s] >= 0.
 
     Raises:
-      ValueError: an input of the wrong shape or not finite (named), or a
-        predictor that returns another shape than (N+1, n, 2).
+      ValueError: an input of the wrong shape or not finite (named), an ego
+        off the template's reference path, or a predictor that returns
+        another shape than (N+1, n, 2).
     """
     ego = _array("ego", ego, (4,))
     ego_accel = _array("ego_accel", ego_accel, (2,))
-    sd, size = _array("sd", sd), _array("size", size)
-    sd, size = (x.reshape(0, 2) if x.size == 0 else x for x in (sd, size))
+    sd = _array("sd", sd)
+    sd = sd.reshape(0, 2) if sd.size == 0 else sd
     if sd.ndim != 2 or sd.shape[1] != 2:
         raise ValueError(f"sd has shape {sd.shape}, expected (n, 2) actor centres (s, d)")
     n_all = sd.shape[0]
+    accel = np.zeros(n_all) if accel is None else accel
+    size = np.tile(np.float64(DEFAULT_CAR_SIZE), (n_all, 1)) if size is None else size
+    size = _array("size", size)
+    size = size.reshape(0, 2) if size.size == 0 else size
     speed, accel = _array("speed", speed, (n_all,)), _array("accel", accel, (n_all,))
     lateral = np.zeros(n_all) if lateral_speed is None else lateral_speed
     lateral = _array("lateral_speed", lateral, (n_all,))
@@ -312,6 +388,7 @@ def scene_at(
     for name, x in (*named, ("lateral_speed", lateral)):
         if not np.all(np.isfinite(x)):
             raise ValueError(f"{name} is not finite: {x}")
+    _on_path(template, float(ego[0]))
     a, n = template.max_actors, template.horizon
     dt = float(template.dt)
     keep = np.argsort(np.abs(sd[:, 0] - ego[0]), kind="stable")[:a]
@@ -324,6 +401,8 @@ def scene_at(
         f32(np.nan_to_num(pad(accel))),
         f32(pad(lateral)),
         f32(lateral_hold),
+        template.lane_centers,
+        template.lane_valid,
     )
     valid = np.zeros((n + 1, a), bool)
     valid[:, :m] = True

@@ -97,7 +97,7 @@ def drive(
     Args:
       task: a ``Scenario`` covering T > horizon steps (``scenarios.merge()``).
     """
-    cfg = PlannerConfig() if cfg is None else cfg
+    cfg = control.closed_loop_config() if cfg is None else cfg
     if not isinstance(cfg, PlannerConfig):
         raise ValueError(f"cfg must be a stgjax.PlannerConfig, got {type(cfg).__name__}")
     n = cfg.horizon

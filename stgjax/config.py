@@ -6,7 +6,7 @@ the field); configs are hashable, so they are static arguments of jit.
 
 Static structure and traced numbers: the fields in ``NUMBERS`` (the potential
 constants, the tolerances, the learning rate, clip norm and convergence
-tolerance, the comfort and path weights) never change the program. The planner
+tolerance, the comfort, path and lane weights) never change the program. The planner
 passes them as traced arguments (``PlannerConfig.numbers``) and compiles on
 the rest (``PlannerConfig.static``) once any number is an array or a tracer
 (``planner.split``; plain Python numbers stay compile-time constants, so the
@@ -289,12 +289,25 @@ class PlannerConfig:
         the path added to the objective, ``path_weight * sum_k d_k^2`` [1/m^2]:
         without it U_lat pushes the ego to the edge of its lane, away from the
         actors in the next lanes. DTT has no path to follow and ignores it.
+      lane_weight: in DTT, weight of the lateral offset from the nearest lane
+        centre added to the objective, ``lane_weight * sum_k min_l (d_k -
+        c_l)^2`` [1/m^2]: the ego keeps a lane and changes lanes as a
+        decision, instead of riding where U_lat pushes it. FSPS ignores it
+        (``path_weight``). Default 0.5, the FSPS path's weight: of 0, 0.05,
+        0.2, 0.5 and 1 on SUMO seed 21 (``benchmarks/optimiser.py --study
+        lane``), the smallest that keeps the plans' median mean offset under
+        0.1 m without raising the median U_total.
       safety: the safe distance to a lead (``stgjax.safety``): ``"rss"``
         (default: the RSS distance with a response time and braking margins)
         or ``"paper"`` (Routine 1's constant s_safe).
       heading_max: [rad] a bound on the heading in the Frenet frame, |d_dot|
-        <= s_dot tan(heading_max) on every step (a lane change needs forward
-        speed; None, the default: no bound, the program as before).
+        <= s_dot tan(heading_max) on every step: a car moves sideways only
+        as it moves forward (a kinematic single-track model cannot turn at a
+        standstill). Default 0.15 rad, the closed loop's setting (a lane
+        change at highway speed needs well under it); None: no bound.
+      road_margin: [m] the planner keeps its turned body this much inside the
+        road edges (``graph.lateral_window``); the feasibility test keeps the
+        plain edges. Default 0.
       safety_margin: [m] the planner's Routine 1 sees every gap (to the lead
         and to the follower) this much shorter, so its plans keep the margin
         beyond the safe distance; the feasibility test and the scores keep
@@ -308,9 +321,11 @@ class PlannerConfig:
     dt: float = 0.1
     virtual_nodes: Literal["kinematic", "paper"] = "kinematic"
     jerk_max: float | None = None
-    heading_max: float | None = None
+    heading_max: float | None = 0.15
+    road_margin: float = 0.0
     comfort: float = 2e-3
     path_weight: float = 0.5
+    lane_weight: float = 0.5
     safety: Literal["rss", "paper"] = "rss"
     safety_margin: float = 0.0
     model: ModelConfig = ModelConfig()
@@ -336,6 +351,9 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.dt={self.dt} must be a positive time step in s")
         _positive(self, "comfort", minimum=0.0)
         _positive(self, "path_weight", minimum=0.0)
+        _positive(self, "lane_weight", minimum=0.0)
+        if not (np.isfinite(self.road_margin) and self.road_margin >= 0):
+            raise ValueError(f"PlannerConfig.road_margin={self.road_margin} must be >= 0 m")
         if self.heading_max is not None and not (0 < self.heading_max < np.pi / 2):
             raise ValueError(
                 f"PlannerConfig.heading_max={self.heading_max} must be in (0, pi/2) rad or None"
@@ -391,6 +409,7 @@ NUMBERS = (
     "optimiser.tol",
     "comfort",
     "path_weight",
+    "lane_weight",
 )
 
 

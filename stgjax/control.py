@@ -26,7 +26,12 @@ What a step decides, in order:
    (``replanning.plan_warm``); ``"MFP"`` and a user's function
    ``Scenario -> (N+1, 2)`` plan from scratch. The plan goes
    through ``safeguard``: an infeasible plan is never executed.
-3. Otherwise the next step of the plan being executed.
+3. Otherwise the next step of the plan being executed. A scene whose frame
+   moved (its ego more than ``FRAME_JUMP`` from where the plan put it: an
+   adapter that measures s from the ego every step, or a world that did not
+   put the ego where it was told) re-bases the rest of the plan on the ego
+   (``Controller._rebase``), so ``Command.target`` is always in the frame of
+   the scene just given, one plan step from its ego.
 
 The fail-safe brakes in lane, as hard as stopping behind the lead's worst
 case needs, at least the comfort ``a_max_long`` and at most the emergency
@@ -56,6 +61,36 @@ from stgjax.types import Scenario
 # s, how far ahead the fail-safe looks for a car moving into the ego's path: the
 # prediction's lateral hold, after which a predicted actor keeps its d
 LEAD_LOOKAHEAD = predict.LATERAL_HOLD
+# m, the planners' margin beyond the safe distance in closed loop, where the
+# prediction is not the actors' future (tuned on SUMO seed 5, 8 scenarios per
+# density, margins 0 / 1 / 2 m)
+CLOSED_LOOP_MARGIN = 1.0
+# m, a scene whose ego is farther than this from where the plan put it has moved
+# its frame (or the world moved the ego): float round-off of a world that puts
+# the ego where it is told stays below it
+FRAME_JUMP = 0.01
+
+
+def closed_loop_config(**changes: Any) -> PlannerConfig:
+    """The planner's config for closed loop, the default of ``Controller``:
+    ``PlannerConfig`` with the ``CLOSED_LOOP_MARGIN`` beyond the safe distance
+    (its heading bound is the default's). With the scenes of ``scene_at``'s
+    defaults (the acceleration and lateral speed held for 2 s), these are the
+    settings every closed-loop benchmark drives with; ``changes`` are
+    ``PlannerConfig.replace``'s."""
+    return PlannerConfig(safety_margin=CLOSED_LOOP_MARGIN).replace(**changes)
+
+
+def in_ego_lane(scene: Scenario, d: jax.Array, width: jax.Array) -> jax.Array:
+    """(A,) bool: bodies at lateral offsets ``d`` (A,) of widths ``width`` (A,)
+    [m] overlap a lane that the ego's body overlaps now (its lane, or both
+    lanes of a lane change)."""
+    half_lane = scene.lane_width / 2
+    ego_on = scene.lane_valid & (
+        jnp.abs(scene.ego[1] - scene.lane_centers) < half_lane + scene.ego_size[1] / 2
+    )  # (L,)
+    on = jnp.abs(d[:, None] - scene.lane_centers[None]) < half_lane + width[:, None] / 2  # (A, L)
+    return jnp.any(on & ego_on[None], axis=1)
 
 
 def _lead(scene: Scenario) -> tuple[jax.Array, jax.Array]:
@@ -64,17 +99,20 @@ def _lead(scene: Scenario) -> tuple[jax.Array, jax.Array]:
     its s now and at the predicted d nearest the ego's of its valid steps
     within ``LEAD_LOOKAHEAD``: a car predicted to move into the ego's path
     (``predict.lateral_shift``) is a lead before its body overlaps the ego's;
-    one that moves in later is the planner's to meet."""
+    one that moves in later is the planner's to meet. Only an actor whose
+    body there enters the ego's lane (``in_ego_lane``) counts: one in the
+    next lane is not a lead of an ego riding near the lane's edge."""
     soon = jnp.arange(scene.actors.shape[0]) * scene.dt <= LEAD_LOOKAHEAD + 1e-6  # (N+1,)
     seen = soon[:, None] & scene.actor_valid  # (N+1, A)
     off = jnp.where(seen, jnp.abs(scene.actors[..., 1] - scene.ego[1]), jnp.inf)
     d_near = jnp.take_along_axis(scene.actors[..., 1], jnp.argmin(off, 0)[None], 0)[0]  # (A,)
+    entering = in_ego_lane(scene, d_near, scene.actor_size[:, 1])
     s_lead, v_lead, _, _ = behavior.lead_and_rear(
         scene.ego[:2],
         scene.ego_size,
         jnp.stack([scene.actors[0, :, 0], d_near], -1),
         scene.actor_speed[0],
-        scene.actor_valid[0],
+        scene.actor_valid[0] & entering,
         scene.actor_size,
     )
     return s_lead, v_lead
@@ -111,21 +149,22 @@ def fail_safe_decel(scene: Scenario) -> jax.Array:
 
 
 def fail_safe(scene: Scenario, horizon: int, dt: float) -> jax.Array:
-    """(N+1, 2) brake in lane: the speed falls by ``fail_safe_decel`` * dt a
-    step to a stop, the lateral speed to 0 at ``a_max_lat``; k = 0 the ego's
-    start [m].
+    """(N+1, 2) brake in lane: the speed falls at ``fail_safe_decel`` to a
+    stop, the lateral speed to 0 at ``a_max_lat``; k = 0 the ego's start [m].
 
     Positions are the running sum of the step speeds (s_k = s_{k-1} + v_k dt),
     the discrete motion whose backward differences are the speeds
-    (``metrics.kinematics``): an ego that executes one step and derives its
-    speed from the positions has braked by the full a * dt. (The continuous
-    s0 + v0 t - a t^2 / 2 differences to v0 - a dt / 2 at the first step: a
-    fail-safe made anew every step from such a speed brakes at half the rate.)
+    (``metrics.kinematics``), and every step brakes at exactly the rate: from
+    a step-mean initial speed (SUMO) the step speeds are v_0 - a k dt; from an
+    instantaneous one (``Scenario.instantaneous``) they are the means of the
+    continuous v_0 - a t, v_0 - a (k - 1/2) dt, so the first step does not
+    brake at twice the rate.
     """
     s0, d0, v0, vd0 = scene.ego
     a = fail_safe_decel(scene)
     a_lat = scene.limits.a_max_lat
-    k = jnp.arange(1, horizon + 1, dtype=jnp.float32) * dt
+    back = jnp.where(scene.instantaneous, 0.5, 0.0)
+    k = (jnp.arange(1, horizon + 1, dtype=jnp.float32) - back) * dt
     v = jnp.maximum(jnp.maximum(v0, 0.0) - a * k, 0.0)
     vd = jnp.sign(vd0) * jnp.maximum(jnp.abs(vd0) - a_lat * k, 0.0)
     zero = jnp.zeros((1,), jnp.float32)
@@ -182,6 +221,8 @@ class State:
         other planners and the fail-safe).
       age: steps of ``plan`` executed.
       failsafe: ``plan`` is the fail-safe's.
+      instantaneous: the scene of ``plan`` had an instantaneous speed
+        (``Scenario.instantaneous``): ``Controller.ego`` reports one too.
     """
 
     key: jax.Array
@@ -193,6 +234,7 @@ class State:
     attention: Any = None
     age: int = flax.struct.field(pytree_node=False, default=0)
     failsafe: bool = flax.struct.field(pytree_node=False, default=False)
+    instantaneous: bool = flax.struct.field(pytree_node=False, default=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -235,13 +277,14 @@ class Controller:
     Attributes:
       planner: ``"STG"``, ``"MFP"`` or a function ``Scenario -> (N+1, 2)``
         Frenet positions.
-      cfg: the planner's config (horizon, dt, limits of the feasibility test).
+      cfg: the planner's config (horizon, dt, limits of the feasibility test);
+        default ``closed_loop_config()``.
       execute: plan steps executed before each replan.
       replan_iters: optimiser steps of a warm STG replan.
     """
 
     planner: PlannerLike = "STG"
-    cfg: PlannerConfig = dataclasses.field(default_factory=PlannerConfig)
+    cfg: PlannerConfig = dataclasses.field(default_factory=closed_loop_config)
     execute: int = 5
     replan_iters: int = 5
 
@@ -306,6 +349,7 @@ class Controller:
         cfg = self.cfg
         t0 = time.perf_counter()
         start = (scene.ego, scene.ego_accel)
+        state = state.replace(instantaneous=bool(scene.instantaneous))
         if bool(_critical_jit(scene)):
             positions = _fail_safe_jit(scene, cfg.horizon, cfg.dt)
             state = state.replace(plan=positions, start=start[0], start_accel=start[1])
@@ -322,6 +366,7 @@ class Controller:
                 decided=True, feasible=bool(feasible), cold=cold, failsafe=bool(failsafe)
             )
         else:
+            state = self._rebase(state, scene)
             decision = dict(decided=False)
         plan = np.asarray(state.plan, np.float64)
         j = state.age + 1
@@ -335,12 +380,51 @@ class Controller:
             **decision,
         )
 
+    def _rebase(self, state: State, scene: Scenario) -> State:
+        """The plan moved with the scene's frame: when the scene's ego is more
+        than ``FRAME_JUMP`` from where the plan put it, the rest of the plan
+        continues from the ego as the scene has it."""
+        here = np.asarray(state.plan, np.float64)[state.age]
+        jump = np.asarray(scene.ego[:2], np.float64) - here
+        if np.hypot(*jump) <= FRAME_JUMP:
+            return state
+        start = np.asarray(state.start, np.float64).copy()
+        start[:2] += jump
+        return state.replace(
+            plan=np.asarray(state.plan, np.float64) + jump, start=jnp.asarray(start, jnp.float32)
+        )
+
+    def warmup(self, template: Scenario, key: jax.Array | int | None = None) -> float:
+        """Compiles what ``step`` runs for scenes of ``template``'s shapes
+        (the planner, its feasibility test, the fail-safe) by stepping once
+        on it; returns the seconds it took. The first ``step`` of a run is
+        then as fast as the others (STG compiles for about a minute on a
+        2-core CPU, less from JAX's persistent cache)."""
+        t0 = time.perf_counter()
+        state, _ = self.step(self.init(key), template)
+        _fail_safe_jit(template, self.cfg.horizon, self.cfg.dt).block_until_ready()
+        jax.block_until_ready(state.plan)
+        return time.perf_counter() - t0
+
     def ego(self, state: State) -> tuple[np.ndarray, np.ndarray]:
         """The commanded ego after the executed steps: (4,) (s, d, v_s, v_d)
-        [m, m/s] and (2,) acceleration [m/s^2], from the plan's differences."""
+        [m, m/s] and (2,) acceleration [m/s^2], from the plan's differences.
+
+        The speed means what the plan's scene meant (``State.instantaneous``):
+        the last step's mean, or the speed now, between the means of the
+        steps before and after (their midpoints lie half a step either side),
+        with the acceleration between them.
+        """
         plan, j, dt = np.asarray(state.plan, np.float64), state.age, self.cfg.dt
         start = np.asarray(state.start, np.float64)
         vel = (plan[j] - plan[j - 1]) / dt
+        if state.instantaneous:
+            if j + 1 < len(plan):
+                after = (plan[j + 1] - plan[j]) / dt
+            else:  # the plan's last step: the acceleration of the step before held
+                before = (plan[j - 1] - plan[j - 2]) / dt if j >= 2 else start[2:]
+                after = 2 * vel - before
+            return np.concatenate([plan[j], (vel + after) / 2]), (after - vel) / dt
         prev = (plan[j - 1] - plan[j - 2]) / dt if j >= 2 else start[2:]
         return np.concatenate([plan[j], vel]), (vel - prev) / dt
 

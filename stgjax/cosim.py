@@ -121,7 +121,7 @@ def run(
       scenario: one scenario of ``stgjax.scenarios.traffic`` (``stgjax.index``).
       planner_name: ``"STG"``, ``"MFP"``, ``"SL2015"`` or a function from a
         ``Scenario`` to (N+1, 2) positions.
-      cfg: the planner's config (default ``PlannerConfig()``).
+      cfg: the planner's config (default ``control.closed_loop_config()``).
       cc: the run's ``CosimConfig``.
       key: PRNG key of the restarts of STG's plans from scratch.
       predictor: ``predict.Predictor``, ``(sd (n, 2), speed (n,), accel (n,),
@@ -141,7 +141,7 @@ def run(
     import libsumo
     import sumolib
 
-    cfg = PlannerConfig() if cfg is None else cfg
+    cfg = control.closed_loop_config() if cfg is None else cfg
     cc = CosimConfig() if cc is None else cc
     if not (callable(planner_name) or planner_name in ("STG", "MFP", "SL2015")):
         raise ValueError(f"planner={planner_name!r}: use 'STG', 'MFP', 'SL2015' or a function")

@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from stgjax import atomic, predict
+from stgjax import atomic, control, predict
+from stgjax.config import PlannerConfig
 from stgjax.cosim_report import (
     BOX_METRICS,
     PLANNERS,
@@ -50,20 +51,16 @@ def stress_event(kind: str | None):
     return (cosim.Event(time=STRESS_AT, kind=kind, decel=8.0, speed=0.0, gap=(5.0, 8.0)),)
 
 
-# m, the planners' margin beyond the safe distance in closed loop (tuned on SUMO
-# seed 5, 8 scenarios per density, margins 0 / 1 / 2 m: README)
-CLOSED_LOOP_MARGIN = 1.0
-# rad, the planners' heading bound in closed loop (PlannerConfig.heading_max): no
-# lane change at walking pace, the stress collisions' cause (README)
-CLOSED_LOOP_HEADING = 0.15
+# the closed loop's settings: control.closed_loop_config's margin and heading bound
+CLOSED_LOOP_MARGIN = control.CLOSED_LOOP_MARGIN
+CLOSED_LOOP_HEADING = PlannerConfig().heading_max
 
 
 def loop_config(safety_margin: float, heading_max: float):
-    """The planners' ``PlannerConfig`` of a closed-loop job: the margin [m]
-    and the heading bound [rad] (0: none) of ``add_loop_arguments``."""
-    import stgjax
-
-    return stgjax.PlannerConfig(safety_margin=safety_margin, heading_max=heading_max or None)
+    """The planners' ``PlannerConfig`` of a closed-loop job:
+    ``control.closed_loop_config`` with the margin [m] and the heading bound
+    [rad] (0: none) of ``add_loop_arguments``."""
+    return control.closed_loop_config(safety_margin=safety_margin, heading_max=heading_max or None)
 
 
 @dataclasses.dataclass(frozen=True)

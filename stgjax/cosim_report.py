@@ -26,6 +26,7 @@ COLUMNS = (  # (metric, header, digits); nuPlan's name in brackets where it mean
     ("lane_changes", "lane changes", 1),
     ("fallbacks", "fallback plans", 1),
     ("failsafes", "fail-safe decisions", 1),
+    ("phantom_failsafes", "phantom fail-safes", 1),
     ("emergency_steps", "emergency steps", 1),
     ("conflicts", "prediction conflicts", 1),
 )
@@ -46,7 +47,8 @@ def summarize(results: list[dict]) -> dict:
                 if r["density"] == density and r["planner"] == planner and not r.get("error")
             ]  # fmt: skip
             for metric, _, _ in COLUMNS:
-                values = np.asarray([r[metric] for r in ok], float)
+                # a run scored before a metric existed lacks it
+                values = np.asarray([r[metric] for r in ok if metric in r], float)
                 if metric.startswith("collision"):
                     row[metric] = int(values.sum())
                 else:
@@ -79,7 +81,7 @@ def markdown(summary: dict, header: str, planners: tuple[str, ...] = PLANNERS) -
     return "\n".join(lines) + "\n"
 
 
-def stress_markdown(results: list[dict]) -> str:
+def stress_markdown(results: list[dict], planners: tuple[str, ...] = PLANNERS) -> str:
     """Per density, event and planner: the events that engaged, the collisions
     (SUMO or rectangles), those in events that braking at the emergency
     deceleration from the event avoids, median min TTC and emergency steps."""
@@ -90,7 +92,7 @@ def stress_markdown(results: list[dict]) -> str:
     ]
     keys = sorted({(r["density"], r["stress"]) for r in results if r.get("stress")})
     for density, kind in keys:
-        for planner in PLANNERS:
+        for planner in planners:
             rows = [r for r in results if r["density"] == density and r.get("stress") == kind
                     and r["planner"] == planner and not r.get("error")]  # fmt: skip
             engaged = [r for r in rows if r["events"] and r["events"][0].get("step") is not None]

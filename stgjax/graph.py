@@ -42,7 +42,7 @@ DIST_SCALE = 10.0  # m, ego-actor edge distances
 
 
 def longitudinal_window(
-    s_dot: jax.Array, c: Constraints, task: jax.Array, dt: float
+    s_dot: jax.Array, c: Constraints, task: jax.Array, dt: jax.Array | float
 ) -> tuple[jax.Array, jax.Array]:
     """Reachable speed window of the next step, ``"kinematic"`` mode.
 
@@ -54,7 +54,8 @@ def longitudinal_window(
 
     Args:
       s_dot: () current speed [m/s]; c: Routine 1 output; task: () int;
-      dt: [s].
+      dt: () the time the change of speed acts over [s]: the step, or half
+        of it from an instantaneous initial speed (``types.step_intervals``).
 
     Returns:
       (lo, hi) [m/s], lo <= hi.
@@ -71,18 +72,44 @@ def longitudinal_window(
     return jnp.where(empty, toward, lo), jnp.where(empty, toward, hi)
 
 
-def _stopping_speed(gap: jax.Array, a: jax.Array, dt: float) -> jax.Array:
+def _stopping_speed(gap: jax.Array, a: jax.Array, reach: jax.Array | float) -> jax.Array:
     """Largest speed towards a bound ``gap`` metres away from which braking at
-    ``a`` stops in time: dt v + v^2 / (2 a) <= gap (negative when past it)."""
+    ``a`` stops in time: reach v + v^2 / (2 a) <= gap (negative when past it);
+    ``reach`` [s] is the step, plus the body's swing (``lateral_window``)."""
     safe_gap = jnp.maximum(gap, 0.0)
-    v = a * (jnp.sqrt(dt**2 + 2.0 * safe_gap / a) - dt)
-    return jnp.where(gap >= 0, v, gap / dt)
+    v = a * (jnp.sqrt(reach**2 + 2.0 * safe_gap / a) - reach)
+    return jnp.where(gap >= 0, v, gap / reach)
 
 
 def heading_bound(s_dot: jax.Array, heading_max: float) -> jax.Array:
     """() the fastest lateral speed [m/s] at forward speed ``s_dot`` [m/s]:
     max(s_dot, 0) tan(heading_max)."""
     return jnp.maximum(s_dot, 0.0) * jnp.tan(heading_max)
+
+
+# m/s: the forward speed below which the body's swing is counted as at this speed
+SWING_FLOOR = 0.5
+
+
+def body_extent(velocity: jax.Array, size: jax.Array) -> jax.Array:
+    """(...) how much farther a body heading along ``velocity`` reaches
+    sideways than one parallel to the path [m].
+
+    A (length L, width W) rectangle centred on its position and turned by the
+    heading theta = atan2(d_dot, s_dot) reaches (L/2)|sin theta| + (W/2)
+    cos theta either side of its centre, against W/2 unturned (the road's
+    tangent for the Frenet frame's edges; the path's curvature is neglected).
+
+    Args:
+      velocity: (..., 2) (s_dot, d_dot) [m/s]; size: (2,) (L, W) [m].
+    """
+    speed = jnp.linalg.norm(velocity, axis=-1)
+    moving = speed > 1e-6
+    safe = jnp.where(moving, speed, 1.0)
+    sin = jnp.where(moving, jnp.abs(velocity[..., 1]) / safe, 0.0)
+    cos = jnp.where(moving, velocity[..., 0] / safe, 1.0)
+    extent = 0.5 * size[0] * sin + 0.5 * size[1] * (jnp.abs(cos) - 1.0)
+    return jnp.maximum(extent, 0.0)
 
 
 def lateral_window(
@@ -92,24 +119,54 @@ def lateral_window(
     scenario: Scenario,
     dt: float,
     cap: jax.Array | None = None,
+    *,
+    reach_dt: jax.Array | float | None = None,
+    forward: jax.Array | None = None,
+    margin: jax.Array | float = 0.0,
 ) -> tuple[jax.Array, jax.Array]:
     """Reachable lateral-speed window of the next step, ``"kinematic"`` mode.
 
-    [d_dot - d_ddot_max dt, d_dot + d_ddot_max dt], intersected with the
-    speeds from which the ego can still stop (at the comfort a_max_lat) before
-    d_lower / d_upper, which keeps the road bounds for the whole horizon once
-    they hold at k = 0, and with ``cap`` (``heading_bound``) with |d_dot| <=
-    cap. When empty, the acceleration bound is kept (the ego moves towards
-    the window at the full rate).
+    [d_dot - d_ddot_max reach_dt, d_dot + d_ddot_max reach_dt], intersected
+    with the speeds from which the ego can still stop (at the comfort
+    a_max_lat) before d_lower / d_upper (less ``margin``), which keeps the
+    road bounds for the whole horizon once they hold at k = 0, and with
+    ``cap`` (``heading_bound``) with |d_dot| <= cap. When empty, the
+    acceleration bound is kept (the ego moves towards the window at the full
+    rate).
+
+    With ``forward`` (the slowest forward speed of the next step [m/s]) the
+    bounds hold for the turned body (``body_extent``): at lateral speed v its
+    corners reach at most c |v| farther, c = (L/2) / forward (|sin| <= |tan|),
+    so moving towards an edge needs dt v + c v + v^2 / (2 a) <= gap, and
+    moving away from it (the rear corner swings towards it) |v| (c - dt) <=
+    gap.
+
+    Args:
+      d, d_dot: () [m], [m/s]; c: Routine 1 at this step; dt: the step [s];
+      reach_dt: the time the change of lateral speed acts over [s] (default
+        ``dt``; ``types.step_intervals``).
 
     Returns:
       (lo, hi) [m/s].
     """
+    reach_dt = dt if reach_dt is None else reach_dt
     a_lat = scenario.limits.a_max_lat
-    r_lo = d_dot - c.d_ddot_max * dt
-    r_hi = d_dot + c.d_ddot_max * dt
-    v_up = _stopping_speed(scenario.d_upper - d, a_lat, dt)
-    v_down = -_stopping_speed(d - scenario.d_lower, a_lat, dt)
+    r_lo = d_dot - c.d_ddot_max * reach_dt
+    r_hi = d_dot + c.d_ddot_max * reach_dt
+    gap_up = scenario.d_upper - margin - d
+    gap_down = d - scenario.d_lower - margin
+    swing = 0.0
+    if forward is not None:
+        swing = 0.5 * scenario.ego_size[0] / jnp.maximum(forward, SWING_FLOOR)
+    v_up = _stopping_speed(gap_up, a_lat, dt + swing)
+    v_down = -_stopping_speed(gap_down, a_lat, dt + swing)
+    if forward is not None:
+        # moving away from an edge swings the rear corners towards it
+        away = jnp.maximum(swing - dt, 1e-6)
+        v_down = jnp.where(
+            swing > dt, jnp.maximum(v_down, -jnp.maximum(gap_up, 0.0) / away), v_down
+        )
+        v_up = jnp.where(swing > dt, jnp.minimum(v_up, jnp.maximum(gap_down, 0.0) / away), v_up)
     if cap is not None:
         v_up, v_down = jnp.minimum(v_up, cap), jnp.maximum(v_down, -cap)
     lo, hi = jnp.maximum(r_lo, v_down), jnp.minimum(r_hi, v_up)
@@ -130,7 +187,11 @@ def jerk_limited(
 
 
 def virtual_nodes(
-    state: jax.Array, c: Constraints, scenario: Scenario, cfg: PlannerConfig
+    state: jax.Array,
+    c: Constraints,
+    scenario: Scenario,
+    cfg: PlannerConfig,
+    reach_dt: jax.Array | float | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """V_{s,k+1} and V_{d,k+1}, each (N_V,), from the ego state at step k.
 
@@ -147,6 +208,8 @@ def virtual_nodes(
       state: (6,) (s, d, s_dot, d_dot, s_ddot, d_ddot) at step k [m, m/s, m/s^2];
         a (4,) state means zero acceleration.
       c: Routine 1 at step k.
+      reach_dt: the time this step's change of speed acts over [s]
+        (``types.step_intervals``; default ``cfg.dt``).
 
     Returns:
       (V_s, V_d), equally spaced from the minimum to the maximum [m].
@@ -162,9 +225,12 @@ def virtual_nodes(
         v_lo, v_hi = speed_window(c, scenario.task)
         s_max, s_min = s + v_hi * dt, s + v_lo * dt  # eq. (8)
     else:
-        v_lo, v_hi = longitudinal_window(s_dot, c, scenario.task, dt)
+        reach = dt if reach_dt is None else reach_dt
+        v_lo, v_hi = longitudinal_window(s_dot, c, scenario.task, reach)
         cap = None if cfg.heading_max is None else heading_bound(s_dot, cfg.heading_max)
-        vd_lo, vd_hi = lateral_window(d, d_dot, c, scenario, dt, cap)
+        vd_lo, vd_hi = lateral_window(
+            d, d_dot, c, scenario, dt, cap, reach_dt=reach, forward=v_lo, margin=cfg.road_margin
+        )
         if cfg.jerk_max is not None:
             lim = scenario.limits
             danger = (c.s_ddot_dec_max > lim.a_max_long) | (c.s_ddot_acc_max > lim.a_max_long)

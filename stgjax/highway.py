@@ -41,7 +41,7 @@ DENSITIES = {  # highway-v0's vehicles_count and vehicles_density per density
     "high": (50, 1.5),
 }
 PLANNERS = ("STG", "MFP", "IDM")
-DEFAULT_PREDICTOR = predict.held_acceleration(2.0)
+DEFAULT_PREDICTOR = predict.held_acceleration(predict.ACCEL_HOLD)
 
 
 def make_env(density: str, seed: int, lanes: int = 3) -> Any:
@@ -86,9 +86,74 @@ def template(env: Any, cfg: PlannerConfig) -> Scenario:
     )
 
 
+class _Stress:
+    """Scripted events (``cosim.Event``: a lead braking to a stop, a car in the
+    next lane cutting in) applied to highway-env's vehicles, and what each
+    met: the step it engaged, the gap and speeds then, and whether braking at
+    the emergency ``limits.a_brake`` from then avoids a collision (as SUMO's
+    ``sumo_world``)."""
+
+    def __init__(self, events, template: Scenario, dt: float):
+        self.events, self.dt = tuple(events), dt
+        self.ego_size = np.asarray(template.ego_size, np.float64)
+        self.limits, self.lane_width = template.limits, float(template.lane_width)
+        self.records = [dict(kind=e.kind, time=e.time, actor=None) for e in self.events]
+
+    def _engage(self, rec: dict, i: int, gap: float, obs: runs.Observation, step: int) -> None:
+        v_e, v_a = obs.ego_speed, float(obs.along[i])
+        b = float(self.limits.a_brake)
+        if rec["kind"] == "brake":  # the lead stops: the ego must stop behind it
+            need = v_e**2 / (2 * b) - v_a**2 / (2 * float(self.limits.a_brake_lead))
+        else:  # the cut-in car holds its speed
+            need = max(v_e - v_a, 0.0) ** 2 / (2 * b)
+        rec.update(step=step, gap=gap, v_ego=v_e, v_actor=v_a, avoidable=bool(gap > need))
+
+    @staticmethod
+    def _brake(vehicle: Any, decel: float, final: float, dt: float) -> None:
+        """From now on the vehicle keeps its lane and brakes at ``decel`` to ``final``."""
+
+        def act(action: Any = None) -> None:
+            steer = vehicle.steering_control(vehicle.target_lane_index)
+            a = max(-decel, (final - vehicle.speed) / dt)
+            vehicle.action = {"steering": float(steer), "acceleration": float(a)}
+
+        vehicle.act = act
+
+    def step(self, k: int, obs: runs.Observation, vehicles: dict, ego: Any) -> None:
+        """Before the road's step k -> k+1, with the observation of step k;
+        ``vehicles`` maps the observation's ids to highway-env's vehicles."""
+        if obs.ids:
+            lead, gap = runs.lead_gaps(obs.ego_sd, self.ego_size, obs.sd, obs.size)
+        else:
+            lead, gap = np.zeros(0, bool), np.zeros(0)
+        for e, rec in zip(self.events, self.records, strict=True):
+            if k * self.dt < e.time - 1e-9 or rec["actor"] is not None:
+                pass
+            elif e.kind == "brake" and lead.any():  # armed until the ego has a lead
+                i = int(np.argmin(np.where(lead, gap, np.inf)))
+                rec["actor"] = obs.ids[i]
+                self._brake(vehicles[obs.ids[i]], e.decel, e.speed, self.dt)
+                self._engage(rec, i, float(gap[i]), obs, k)
+            elif e.kind == "cut_in" and obs.ids:  # armed until a car fits the gap
+                dd = obs.sd[:, 1] - obs.ego_sd[1]
+                side = (~lead) & (np.abs(dd) < 1.5 * self.lane_width) & (gap >= e.gap[0])
+                side &= gap <= e.gap[1]
+                if side.any():
+                    i = int(np.argmin(np.where(side, gap, np.inf)))
+                    car = vehicles[obs.ids[i]]
+                    rec.update(actor=obs.ids[i], started=k)
+                    car.enable_lane_change = False  # MOBIL may not take it back
+                    car.target_lane_index = ego.lane_index
+            if e.kind == "cut_in" and rec["actor"] in obs.ids and "step" not in rec:
+                i = obs.ids.index(rec["actor"])
+                if lead[i]:
+                    self._engage(rec, i, float(gap[i]), obs, k)
+
+
 class HighwayWorld(runs.LiveWorld):
     """A ``control.World`` of a highway-env road; with ``drives_itself`` its
-    own IDM/MOBIL driver keeps the ego."""
+    own IDM/MOBIL driver keeps the ego; ``events`` (``cosim.Event``) are the
+    stress runs' scripted events."""
 
     def __init__(
         self,
@@ -97,6 +162,7 @@ class HighwayWorld(runs.LiveWorld):
         predictor: predict.Predictor = DEFAULT_PREDICTOR,
         drives_itself: bool = False,
         lateral_hold: float = predict.LATERAL_HOLD,
+        events: tuple = (),
     ):
         self.env, self.road, self.cfg, self.predictor = env, env.road, cfg, predictor
         self.lateral_hold = lateral_hold
@@ -114,6 +180,8 @@ class HighwayWorld(runs.LiveWorld):
         self.ego = env.vehicle
         self._target: control.Command | None = None
         self._labels: dict[Any, str] = {}
+        self._stress = _Stress(events, self.template, cfg.dt)
+        self._step = 0
         super().__init__(self.observe())
 
     def observe(self) -> runs.Observation:
@@ -161,6 +229,11 @@ class HighwayWorld(runs.LiveWorld):
     def advance(self, command: control.Command | None) -> bool:
         """One road step (every driver acts, then moves); False once the ego crashed."""
         self._target = command
+        if self._stress.events:
+            vehicles = {label: v for v, label in self._labels.items()}
+            self._stress.step(self._step, self.observations[-1], vehicles, self.ego)
+            self.events = self._stress.records
+        self._step += 1
         self.road.act()
         self.road.step(self.cfg.dt)
         crashed = bool(self.ego.crashed or self.ego.impact is not None)
@@ -185,19 +258,22 @@ def run(
     key: jax.Array | int | None = None,
     predictor: predict.Predictor = DEFAULT_PREDICTOR,
     lateral_hold: float = predict.LATERAL_HOLD,
+    events: tuple = (),
 ) -> tuple[runs.Run, Scenario]:
     """Drives highway-env's ego for ``duration`` s (see the module docstring).
 
     Returns:
       (the ``runs.Run``, the road's scene template, what ``runs.score`` needs).
 
-    ``predictor`` and ``lateral_hold`` predict the actors (``cosim.run``).
+    ``predictor`` and ``lateral_hold`` predict the actors (``cosim.run``);
+    ``cfg`` defaults to ``control.closed_loop_config()``; ``events``
+    (``cosim.Event``) script a stress run's lead braking or cut-in.
 
     Raises:
       ValueError: an unknown density or planner, a run shorter than a step,
         or a negative ``lateral_hold``.
     """
-    cfg = PlannerConfig() if cfg is None else cfg
+    cfg = control.closed_loop_config() if cfg is None else cfg
     predict.check_lateral_hold(lateral_hold)
     steps = int(round(duration / cfg.dt))
     if steps < 1:
@@ -206,10 +282,10 @@ def run(
         raise ValueError(f"planner={planner!r}: use 'STG', 'MFP', 'IDM' or a function")
     env = make_env(density, seed)
     if planner == "IDM":
-        world = HighwayWorld(env, cfg, predictor, drives_itself=True, lateral_hold=lateral_hold)
+        world = HighwayWorld(env, cfg, predictor, True, lateral_hold, events)
         world.drive_itself(steps)
         return runs.pack("IDM", cfg.dt, world, None), world.template
     controller = control.Controller(planner, cfg, execute, replan_iters)
-    world = HighwayWorld(env, cfg, predictor, lateral_hold=lateral_hold)
+    world = HighwayWorld(env, cfg, predictor, lateral_hold=lateral_hold, events=events)
     trace = control.run(world, controller, world.observed_ego(), np.zeros(2), steps, key)
     return runs.pack(controller.name, cfg.dt, world, trace), world.template

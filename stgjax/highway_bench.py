@@ -25,13 +25,15 @@ import numpy as np
 
 from stgjax import atomic, predict
 from stgjax.cosim_bench import (
+    STRESS,
     add_loop_arguments,
     check_loop_arguments,
     finished,
     loop_config,
     run_jobs,
+    stress_event,
 )
-from stgjax.cosim_report import BOX_METRICS, box_values, markdown, summarize
+from stgjax.cosim_report import BOX_METRICS, box_values, markdown, stress_markdown, summarize
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,10 +49,12 @@ class Job:
     safety_margin: float = 0.0  # PlannerConfig.safety_margin [m] of STG and MFP
     heading_max: float = 0.0  # PlannerConfig.heading_max [rad] of STG and MFP (0: none)
     lateral_hold: float = predict.LATERAL_HOLD  # s, the actors' lateral speed held (highway.run)
+    stress: str | None = None  # a ``cosim_bench.STRESS`` event, or None
 
     @property
     def name(self) -> str:
-        return f"{self.density}-{self.seed:03d}-{self.planner}"
+        tail = f"-{self.stress}" if self.stress else ""
+        return f"{self.density}-{self.seed:03d}-{self.planner}{tail}"
 
 
 def _one(job: Job, out: str, keep_trajectory: bool = False) -> dict:
@@ -64,6 +68,7 @@ def _one(job: Job, out: str, keep_trajectory: bool = False) -> dict:
         r, scene = highway.run(
             job.density, job.seed, job.planner, cfg, duration=job.duration,
             execute=job.execute, replan_iters=job.replan_iters, lateral_hold=job.lateral_hold,
+            events=stress_event(job.stress),
         )  # fmt: skip
         result = dict(dataclasses.asdict(job), **runs.score(r, scene), ended=r.ended)
         result["index"] = job.seed
@@ -82,13 +87,14 @@ def benchmark(args: argparse.Namespace) -> dict:
 
     out = Path(args.out)
     t_start = time.perf_counter()
-    densities = [d.strip() for d in args.densities.split(",") if d.strip()]
+    densities = list(dict.fromkeys(d.strip() for d in args.densities.split(",") if d.strip()))
+    kinds = STRESS if args.stress else (None,)
     jobs = [
         Job(
             d, s, p, args.duration, args.execute, args.replan_iters, args.safety_margin,
-            args.heading_max, args.lateral_hold,
+            args.heading_max, args.lateral_hold, kind,
         )
-        for d in densities for s in range(args.seeds) for p in highway.PLANNERS
+        for d in densities for s in range(args.seeds) for kind in kinds for p in highway.PLANNERS
     ]  # fmt: skip
     results = run_jobs(jobs, finished(jobs, out), _one, {}, args.workers, out, t_start)
     summary = summarize(results)
@@ -105,6 +111,8 @@ def benchmark(args: argparse.Namespace) -> dict:
         f"held for {args.lateral_hold:g} s."
     )
     text = markdown(summary, header, planners=highway.PLANNERS)
+    if args.stress:
+        text += "\n" + stress_markdown(results, planners=highway.PLANNERS)
     atomic.write_text(out / "highway.md", text)
     report = {"config": vars(args), "wall_s": wall, "summary": summary, "runs": results}
     atomic.write_text(out / "highway.json", json.dumps(report, indent=1))
@@ -126,6 +134,12 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--densities", default="low,medium,high", help="comma list")
     ap.add_argument("--seeds", type=int, default=5, help="highway-v0 seeds 0..N-1 per density")
     add_loop_arguments(ap, duration=30.0, out="results/highway")
+    ap.add_argument(
+        "--stress",
+        action="store_true",
+        help="stress runs instead: 5 s in, the ego's lead brakes at 8 m/s² to a stop, or a car "
+        "in the next lane 5-8 m ahead cuts in",
+    )
     args = ap.parse_args(argv)
     names = [d.strip() for d in args.densities.split(",") if d.strip()]
     if not names or any(d not in highway.DENSITIES for d in names):

@@ -11,8 +11,10 @@ every step k -> k+1 kinematically allowed: the speed in the reachable window
 of ``graph.longitudinal_window`` (Routine 1's window with the safety-gap speed
 ``v_gap``, intersected with its acceleration limits; a ride at the full allowed
 rate towards a window it cannot yet reach counts as allowed), |lateral
-acceleration| <= Routine 1's d_ddot_max and d within the road bounds, with
-``PlannerConfig.tolerance``.
+acceleration| <= Routine 1's d_ddot_max, the heading bound, and the body,
+turned to the step's heading, on the road (``off_road``), with
+``PlannerConfig.tolerance``. The first step's acceleration is the physical
+one for the scene's kind of initial speed (``types.step_intervals``).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import jax.numpy as jnp
 
 from stgjax import behavior, graph, potentials, safety
 from stgjax.config import PlannerConfig
-from stgjax.types import Metrics, Scenario
+from stgjax.types import Metrics, Scenario, step_intervals
 
 
 def kinematics(
@@ -33,7 +35,9 @@ def kinematics(
     """Velocities, accelerations and jerks by backward finite differences.
 
     They start from the ego's initial velocity and acceleration, so a plan
-    that begins with a jump pays for it.
+    that begins with a jump pays for it. Velocities are step means; the
+    first step's acceleration acts over half a step from an instantaneous
+    initial speed (``types.step_intervals``), so it is the physical one.
 
     Args:
       positions: (N+1, 2) (s, d) [m].
@@ -43,9 +47,26 @@ def kinematics(
       initial velocity, the initial acceleration and zero jerk.
     """
     vel = jnp.concatenate([scenario.ego[None, 2:], jnp.diff(positions, axis=0) / dt])
-    acc = jnp.concatenate([scenario.ego_accel[None], jnp.diff(vel, axis=0) / dt])
+    reach = step_intervals(scenario.instantaneous, positions.shape[0] - 1, dt)
+    acc = jnp.concatenate([scenario.ego_accel[None], jnp.diff(vel, axis=0) / reach[:, None]])
     jerk = jnp.concatenate([jnp.zeros((1, 2)), jnp.diff(acc, axis=0) / dt])
     return vel, acc, jerk
+
+
+def speeds_at_steps(positions: jax.Array, scenario: Scenario, dt: float) -> jax.Array:
+    """(N+1, 2) the ego's velocity at each step k = 0..N [m/s].
+
+    Row 0 is the scene's. After it, with a step-mean initial speed (SUMO)
+    the mean of the step that ends at k, as SUMO reports its speeds; with an
+    instantaneous one, the speed at k of the motion whose step means are the
+    speeds at the steps' midpoints: halfway between the means of the steps
+    either side of k (the last step's acceleration held at N).
+    """
+    vel, _, _ = kinematics(positions, scenario, dt)
+    mean = vel[1:]
+    after = jnp.concatenate([mean[1:], 2 * mean[-1:] - mean[-2:-1]], axis=0)
+    now = jnp.where(scenario.instantaneous, (mean + after) / 2, mean)
+    return jnp.concatenate([vel[:1], now], axis=0)
 
 
 def collisions(positions: jax.Array, scenario: Scenario) -> jax.Array:
@@ -69,13 +90,14 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
     harder).
     """
     vel, acc, _ = kinematics(positions, scenario, cfg.dt)
+    reach = step_intervals(scenario.instantaneous, cfg.horizon, cfg.dt)
     tol = cfg.tolerance
 
-    def bad(pos, v, act, spd, val, v_next, a_next, slack):
+    def bad(pos, v, act, spd, val, v_next, a_next, reach_dt, slack):
         c = behavior.constraints_at(
             pos, act, spd, val, scenario, ego_speed=v[0], rule=cfg.safety, slack=slack
         )
-        lo, hi = graph.longitudinal_window(v[0], c, scenario.task, cfg.dt)
+        lo, hi = graph.longitudinal_window(v[0], c, scenario.task, reach_dt)
         speed_bad = (v_next[0] < lo - tol.speed) | (v_next[0] > hi + tol.speed)
         long_bad = (a_next[0] > c.s_ddot_acc_max + tol.accel) | (
             a_next[0] < -c.s_ddot_dec_max - tol.accel
@@ -83,21 +105,19 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
         lat_bad = jnp.abs(a_next[1]) > c.d_ddot_max + tol.accel
         if cfg.heading_max is not None:  # above the heading bound, unless slowing at full rate
             cap = graph.heading_bound(v[0], cfg.heading_max)
-            slowest = jnp.maximum(jnp.abs(v[1]) - c.d_ddot_max * cfg.dt, cap)
+            slowest = jnp.maximum(jnp.abs(v[1]) - c.d_ddot_max * reach_dt, cap)
             lat_bad |= jnp.abs(v_next[1]) > slowest + tol.speed
         return speed_bad | long_bad | lat_bad
 
-    def step(pos, v, act, spd, val, v_next, a_next, pos_next):
+    def step(pos, v, act, spd, val, v_next, a_next, reach_dt, pos_next):
         # bad only if bad at every slack: the gaps as they are, either side of a
         # safe distance's edge, and the planner's own gaps (shorter by the margin)
         slacks = (0.0, tol.gap, -tol.gap) + ((-cfg.safety_margin,) if cfg.safety_margin else ())
         limits_bad = functools.reduce(
-            jnp.logical_and, (bad(pos, v, act, spd, val, v_next, a_next, x) for x in slacks)
+            jnp.logical_and,
+            (bad(pos, v, act, spd, val, v_next, a_next, reach_dt, x) for x in slacks),
         )
-        road_bad = (pos_next[1] < scenario.d_lower - tol.road) | (
-            pos_next[1] > scenario.d_upper + tol.road
-        )
-        return limits_bad | road_bad
+        return limits_bad | off_road(pos_next, v_next, scenario, tol.road)
 
     return jax.vmap(step)(
         positions[:-1],
@@ -107,8 +127,28 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
         scenario.actor_valid[:-1],
         vel[1:],
         acc[1:],
+        reach,
         positions[1:],
     )
+
+
+def off_road(
+    position: jax.Array, velocity: jax.Array, scenario: Scenario, tol: jax.Array | float = 0.0
+) -> jax.Array:
+    """(...) bool: the ego's body, turned to the heading of ``velocity``,
+    crosses a road edge by more than ``tol`` [m].
+
+    The edges are d_lower - W/2 and d_upper + W/2 (``Scenario.d_lower`` and
+    ``d_upper`` bound the centre of an unturned body); the turned body reaches
+    ``graph.body_extent`` farther.
+
+    Args:
+      position: (..., 2) (s, d) [m]; velocity: (..., 2) (s_dot, d_dot), the
+        step's mean [m/s].
+    """
+    extent = graph.body_extent(velocity, scenario.ego_size)
+    d = position[..., 1]
+    return (d - extent < scenario.d_lower - tol) | (d + extent > scenario.d_upper + tol)
 
 
 def distance_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> jax.Array:
@@ -124,9 +164,10 @@ def distance_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerCo
     path of an ego that kept its start lateral position: a lane change may not
     cut in front of the target lane's follower inside its safe distance (an
     actor that changes into the ego's lane behind it is not the ego's to keep
-    away).
+    away). The ego's speed at step k is ``speeds_at_steps``'s, at the time of
+    its position.
     """
-    vel, _, _ = kinematics(positions, scenario, cfg.dt)
+    vel = speeds_at_steps(positions, scenario, cfg.dt)
     # (N+1, A) the actors in the path of an ego that kept its start lateral
     # position: the others come behind it only by the ego's own lateral move
     kept = safety.is_lead(

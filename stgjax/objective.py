@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from stgjax import behavior, graph, potentials
 from stgjax.config import PlannerConfig
 from stgjax.model import STGNet
-from stgjax.types import FSPS, Scenario
+from stgjax.types import FSPS, Scenario, step_intervals
 
 
 @flax.struct.dataclass
@@ -102,37 +102,55 @@ def rollout_sown(
     reach_s = potentials.reach(scenario)
 
     def step(state, xs):
-        act_next, val_next, probe = xs[3:]
-        y, attention, s_dot_max, sown = _decide(net, params, state, xs[:5], scenario, cfg, probe)
+        act_next, val_next, reach_dt, probe = xs[3:]
+        y, attention, s_dot_max, sown = _decide(net, params, state, xs[:6], scenario, cfg, probe)
         vel = (y - state[:2]) / cfg.dt
-        acc = (vel - state[2:4]) / cfg.dt
+        acc = (vel - state[2:4]) / reach_dt
         u_o, u_v = potentials.step_potentials(
             y, vel[0], s_dot_max, act_next, val_next, reach_s, cfg.potential
         )
         jerk = (acc - state[4:]) / cfg.dt
         return jnp.concatenate([y, vel, acc]), (y, u_o, u_v, jerk, attention, sown)
 
-    xs = (*_step_inputs(scenario), probes)
+    xs = (*_step_inputs(scenario, cfg.dt), probes)
     state0 = jnp.concatenate([scenario.ego, scenario.ego_accel])
     _, (ys, u_o, u_v, jerk, attention, sown) = jax.lax.scan(step, state0, xs)
     positions = jnp.concatenate([scenario.ego[None, :2], ys])
     u_total = jnp.sum(u_o + u_v)
-    # FSPS follows a path: its lateral offset from the path costs path_weight d^2
-    off_path = jnp.where(scenario.task == FSPS, jnp.sum(ys[:, 1] ** 2), 0.0)
-    loss = u_total + cfg.comfort * jnp.sum(jerk**2) + cfg.path_weight * off_path
+    # FSPS follows a path: its lateral offset from the path costs path_weight d^2;
+    # DTT keeps a lane: the offset from the nearest lane centre costs lane_weight
+    fsps = scenario.task == FSPS
+    off_path = jnp.where(fsps, jnp.sum(ys[:, 1] ** 2), 0.0)
+    off_lane = jnp.where(fsps, 0.0, jnp.sum(lane_offset(ys[:, 1], scenario) ** 2))
+    loss = (
+        u_total
+        + cfg.comfort * jnp.sum(jerk**2)
+        + cfg.path_weight * off_path
+        + cfg.lane_weight * off_lane
+    )
     return Rollout(positions, u_o, u_v, jerk, attention, u_total, loss), sown
 
 
-def _step_inputs(scenario: Scenario) -> tuple[jax.Array, ...]:
-    """What each step k = 0..N-1 reads of the actors, stacked over k: centres
+def lane_offset(d: jax.Array, scenario: Scenario) -> jax.Array:
+    """(...) the distance of lateral positions ``d`` (...) [m] to the nearest
+    valid lane centre [m]."""
+    off = jnp.abs(d[..., None] - scenario.lane_centers)
+    return jnp.min(jnp.where(scenario.lane_valid, off, jnp.inf), axis=-1)
+
+
+def _step_inputs(scenario: Scenario, dt: float) -> tuple[jax.Array, ...]:
+    """What each step k = 0..N-1 reads, stacked over k: the actors' centres
     (N, A, 2), speeds (N, A) and validity (N, A) at k, centres and validity
-    at k + 1 (``_decide``'s ``xs``)."""
+    at k + 1, and the time the step's change of speed acts over (N,) [s]
+    (``types.step_intervals``) (``_decide``'s ``xs``)."""
+    n = scenario.horizon
     return (
         scenario.actors[:-1],
         scenario.actor_speed[:-1],
         scenario.actor_valid[:-1],
         scenario.actors[1:],
         scenario.actor_valid[1:],
+        step_intervals(scenario.instantaneous, n, dt),
     )
 
 
@@ -140,14 +158,15 @@ def _decide(net, params, state, xs, scenario, cfg, probe=None):
     """One step of the network from ``state`` (6,) (s, d, velocities,
     accelerations): (y (2,) the next (s, d) [m], attention (A,), s_dot_max of
     the speed window, the sown inputs or None). ``xs``: the actors' (A, 2)
-    centres, (A,) speeds and validity now, centres and validity next."""
-    act, spd, val, act_next, val_next = xs
+    centres, (A,) speeds and validity now, centres and validity next, and
+    the time the step's change of speed acts over [s]."""
+    act, spd, val, act_next, val_next, reach_dt = xs
     # the planner's margin beyond the safe distances (none: the same program as before)
     margin = {"slack": -cfg.safety_margin} if cfg.safety_margin else {}
     c = behavior.constraints_at(
         state[:2], act, spd, val, scenario, ego_speed=state[2], rule=cfg.safety, **margin
     )
-    v_s, v_d = graph.virtual_nodes(state, c, scenario, cfg)
+    v_s, v_d = graph.virtual_nodes(state, c, scenario, cfg, reach_dt)
     g = graph.build_graph(state[:4], act_next, val_next, v_s, v_d, cfg.dt)
     if probe is None:
         (y, attention), sown = net.apply(params, g, v_s, v_d), None

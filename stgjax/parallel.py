@@ -68,7 +68,7 @@ def plan_batch(
     processes, and every process gets the whole result.
 
     A sweep in one call: the config's numbers (``config.NUMBERS``: potential
-    constants, tolerances, learning rate, comfort and path weights) may hold
+    constants, tolerances, learning rate, comfort, path and lane weights) may hold
     one value per scenario, e.g. ``cfg.with_numbers({"potential.b1": b1})``
     with ``b1`` an array of shape (n,); once a number is an array all of them
     are traced, and configs that differ only in numbers share one compiled

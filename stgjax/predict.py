@@ -20,13 +20,20 @@ to check a plan against in one ``vmap``.
 
 Lateral motion is one rule for every predictor (``lateral_shift``): an actor
 keeps its measured lateral speed for ``hold`` seconds (``LATERAL_HOLD`` in
-closed loop), then its d; ``builders.scene_at`` adds it to the predictor's
-output. A car that has started a lane change into the ego's path is then in
-it within the horizon, not only once its body overlaps the ego's.
+closed loop), then its d, and a lane change ends at the centre of the lane it
+heads for; ``builders.scene_at`` adds it to the predictor's output. A car
+that has started a lane change into the ego's path is then in it within the
+horizon, not only once its body overlaps the ego's, and one that changes
+into the lane beside the ego is not predicted through it.
+
+The parameterised predictors (``held_acceleration``, ``braking``) are frozen
+dataclasses: equal when their parameters are, so a compiled scene builder is
+shared by every instance with the same parameters.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 
 import jax
@@ -38,6 +45,8 @@ Predictor = Callable[[jax.Array, jax.Array, jax.Array, int, float], jax.Array]
 # lane change in SUMO (3.2 m lanes at 1 m/s); 2 s against 0 on seed 5's stress
 # runs (README, "Stress")
 LATERAL_HOLD = 2.0
+# s, how long the closed loop holds an actor's measured acceleration (``held_acceleration``)
+ACCEL_HOLD = 2.0
 
 
 def _times(horizon: int, dt: float) -> jax.Array:
@@ -77,12 +86,25 @@ def constant_acceleration(
     return _along(sd, _stop_at_zero(sd, speed, accel, _times(horizon, dt)))
 
 
-def held_acceleration(hold: float = 2.0) -> Predictor:
+@dataclasses.dataclass(frozen=True)
+class held_acceleration:  # noqa: N801 - a predictor, called like the functions above
     """Every actor holds its measured acceleration for ``hold`` seconds, then its
     speed (a braking actor that stops before stays stopped): a measured
-    acceleration says little about the far end of a 5 s horizon."""
+    acceleration says little about the far end of a 5 s horizon.
 
-    def predict(sd, speed, accel, horizon, dt):
+    A value: two with the same ``hold`` are equal and hash alike, so
+    ``scene_at(..., predictor=held_acceleration(2.0))`` written inline
+    compiles once.
+    """
+
+    hold: float = 2.0
+
+    @property
+    def __name__(self) -> str:
+        return f"held_acceleration_{self.hold:g}"
+
+    def __call__(self, sd, speed, accel, horizon, dt):
+        hold = self.hold
         t = _times(horizon, dt)
         speed = jnp.maximum(jnp.asarray(speed, jnp.float32), 0.0)
         accel = jnp.asarray(accel, jnp.float32)
@@ -92,20 +114,22 @@ def held_acceleration(hold: float = 2.0) -> Predictor:
         v_held = jnp.maximum(speed + accel * jnp.minimum(hold, t_stop), 0.0)
         return _along(sd, s_held + v_held[None] * jnp.maximum(t - hold, 0.0))
 
-    predict.__name__ = f"held_acceleration_{hold:g}"
-    return predict
 
+@dataclasses.dataclass(frozen=True)
+class braking:  # noqa: N801 - a predictor, called like the functions above
+    """The worst case: every actor brakes at ``a_brake`` [m/s^2] from now to a
+    stop. A value, equal by ``a_brake`` (as ``held_acceleration``)."""
 
-def braking(a_brake: float = 8.0) -> Predictor:
-    """The worst case: every actor brakes at ``a_brake`` [m/s^2] from now to a stop."""
+    a_brake: float = 8.0
 
-    def predict(sd, speed, accel, horizon, dt):
+    @property
+    def __name__(self) -> str:
+        return f"braking_{self.a_brake:g}"
+
+    def __call__(self, sd, speed, accel, horizon, dt):
         del accel
-        decel = jnp.full(jnp.shape(speed), -a_brake, jnp.float32)
+        decel = jnp.full(jnp.shape(speed), -self.a_brake, jnp.float32)
         return _along(sd, _stop_at_zero(sd, speed, decel, _times(horizon, dt)))
-
-    predict.__name__ = f"braking_{a_brake:g}"
-    return predict
 
 
 def check_lateral_hold(hold: float) -> float:
@@ -115,12 +139,46 @@ def check_lateral_hold(hold: float) -> float:
     return float(hold)
 
 
-def lateral_shift(lateral_speed: jax.Array, horizon: int, dt: float, hold: float) -> jax.Array:
+# m: an actor this close to a lane centre is in that lane; moving, it heads for the next
+IN_LANE = 0.05
+
+
+def lateral_shift(
+    lateral_speed: jax.Array,
+    horizon: int,
+    dt: float,
+    hold: float,
+    d: jax.Array | None = None,
+    lane_centers: jax.Array | None = None,
+    lane_valid: jax.Array | None = None,
+) -> jax.Array:
     """(horizon + 1, n) each actor's predicted change of d [m]: its lateral
     speed ``lateral_speed`` (n,) [m/s] held for ``hold`` [s] (0: none), then
-    its d kept; row 0 = 0."""
+    its d kept; row 0 = 0.
+
+    With the road's lanes (``d`` (n,) the actors' offsets now, ``lane_centers``
+    (L,) and ``lane_valid`` (L,)), a lane change ends at the centre of the
+    lane it heads for: the nearest centre more than ``IN_LANE`` beyond its d
+    in the direction it moves (its d where there is none). A car two lanes
+    away that starts a fast lane change (highway-env's 3-5 m/s) is then
+    predicted into the lane between, not through the ego's; SUMO's slow ones
+    (about 1 m/s) reach it within the hold anyway.
+    """
     t = jnp.minimum(_times(horizon, dt), jnp.maximum(hold, 0.0))
-    return t * jnp.asarray(lateral_speed, jnp.float32)[None]
+    v = jnp.asarray(lateral_speed, jnp.float32)
+    shift = t * v[None]
+    if lane_centers is None:
+        return shift
+    d = jnp.asarray(d, jnp.float32)[:, None]  # (n, 1)
+    up = lane_valid & (lane_centers > d + IN_LANE)
+    down = lane_valid & (lane_centers < d - IN_LANE)
+    reach_up = jnp.min(jnp.where(up, lane_centers, jnp.inf), axis=1) - d[:, 0]
+    reach_down = jnp.max(jnp.where(down, lane_centers, -jnp.inf), axis=1) - d[:, 0]
+    reach_up = jnp.where(jnp.isfinite(reach_up), reach_up, 0.0)
+    reach_down = jnp.where(jnp.isfinite(reach_down), reach_down, 0.0)
+    return jnp.where(
+        v[None] > 0, jnp.minimum(shift, reach_up[None]), jnp.maximum(shift, reach_down[None])
+    )
 
 
 def futures(

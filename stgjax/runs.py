@@ -21,6 +21,7 @@ from stgjax.config import PlannerConfig
 from stgjax.types import Scenario
 
 TTC_BOUND = 1.5  # s, nuPlan's time-to-collision bound
+PHANTOM_WINDOW = 2.0  # s after a fail-safe decision in which a real lead must show
 ACCEL_WINDOW = 5  # steps (0.5 s) over which an actor's acceleration is measured
 
 
@@ -280,6 +281,46 @@ def pack(name: str, dt: float, world: LiveWorld, trace: control.Trace | None) ->
     )
 
 
+def phantom_failsafes(r: Run, scenario: Scenario, in_lane: np.ndarray) -> int:
+    """Fail-safe decisions that no real lead called for: within
+    ``PHANTOM_WINDOW`` seconds of the decision in the run as it went, no
+    actor ahead of the ego with its body in a lane the ego's body is in
+    (``in_lane`` (T+1, M) bool) came inside the ego's safe distance.
+
+    Args:
+      r: the run; scenario: its limits and lanes; in_lane: as above.
+    """
+    if not len(r.actor_ids) or not r.failsafe.size:
+        return 0
+    ego_size = np.asarray(scenario.ego_size, np.float64)
+    lead_any, gap = lead_gaps(r.positions, ego_size, r.actors, r.actor_size)
+    ahead = np.isfinite(r.actors[..., 0]) & (r.actors[..., 0] > r.positions[:, None, 0])
+    need = np.asarray(
+        safety.safe_distance(
+            jnp.asarray(r.ego_speed[:, None], jnp.float32),
+            jnp.asarray(np.nan_to_num(r.actor_speed), jnp.float32),
+            scenario.limits,
+        )
+    )
+    real = (ahead & in_lane & (gap < need)).any(axis=1)  # (T+1,)
+    window = int(round(PHANTOM_WINDOW / r.dt))
+    steps = r.replans[r.failsafe.astype(bool)]
+    return int(sum(not real[k : k + window + 1].any() for k in steps))
+
+
+def lanes_entered(r: Run, scenario: Scenario) -> np.ndarray:
+    """(T+1, M) bool: each actor's body overlaps a lane that the ego's body
+    overlaps at that step (``control.in_ego_lane``'s test on the run)."""
+    centres = np.asarray(scenario.lane_centers)[np.asarray(scenario.lane_valid)]
+    half = float(scenario.lane_width) / 2
+    ego_w = float(scenario.ego_size[1])
+    ego_on = np.abs(r.positions[:, 1:2] - centres[None]) < half + ego_w / 2  # (T+1, L)
+    d = np.nan_to_num(r.actors[..., 1], nan=1e9)
+    width = r.actor_size[:, 1] if len(r.actor_ids) else np.zeros(0)
+    on = np.abs(d[..., None] - centres) < half + width[None, :, None] / 2  # (T+1, M, L)
+    return (on & ego_on[:, None]).any(axis=-1)
+
+
 def score(r: Run, scenario: Scenario, rule: safety.Rule = "rss") -> dict[str, float]:
     """Closed-loop metrics of a run (nuPlan's names where they mean the same).
 
@@ -357,6 +398,7 @@ def score(r: Run, scenario: Scenario, rule: safety.Rule = "rss") -> dict[str, fl
         lane_changes=int(np.sum(np.diff(lane) != 0)),
         fallbacks=int(np.sum(r.cold[1:])) if r.cold.size else 0,
         failsafes=int(np.sum(r.failsafe)),
+        phantom_failsafes=phantom_failsafes(r, scenario, lanes_entered(r, scenario)),
         emergency_steps=int(np.sum(acc[:, 0] < -hard)) if acc.size else 0,
         conflicts=int(np.sum(r.conflict)),
         driven_s=float((len(pos) - 1) * dt),

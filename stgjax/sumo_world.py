@@ -23,7 +23,7 @@ from stgjax import control, frenet, predict, runs
 from stgjax.config import PlannerConfig
 from stgjax.types import Scenario
 
-DEFAULT_PREDICTOR = predict.held_acceleration(2.0)
+DEFAULT_PREDICTOR = predict.held_acceleration(predict.ACCEL_HOLD)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -153,6 +153,13 @@ class Scenario:
         sl2015_valid: () bool, False when the scenario has none.
       dt: () the time step of the recording [s]; it must equal
         ``PlannerConfig.dt`` (checked when planning).
+      instantaneous: () bool, what the ego's speed ``ego[2:]`` means: True,
+        the speed at k = 0 (a vehicle's speedometer, CommonRoad's states,
+        highway-env); False, the mean over the last step (SUMO's default
+        Euler update moves a vehicle by the speed it reports). Every step
+        after the first is a mean over its step, so from an instantaneous
+        speed the first step's acceleration acts over half a step
+        (``step_intervals``).
       meta: host-side description (density, seed, SUMO ids, net file), a tuple
         of (key, value) pairs; not a pytree leaf.
     """
@@ -175,6 +182,7 @@ class Scenario:
     sl2015: jax.Array
     sl2015_valid: jax.Array
     dt: jax.Array
+    instantaneous: jax.Array
     meta: tuple = flax.struct.field(pytree_node=False, default=())
 
     @property
@@ -225,6 +233,7 @@ class Scenario:
             "sl2015": lead + (n1, 2),
             "sl2015_valid": lead,
             "dt": lead,
+            "instantaneous": lead,
         }
         for name, shape in expected.items():
             got = np.shape(getattr(self, name))
@@ -247,6 +256,11 @@ class Scenario:
             raise TypeError(
                 f"Scenario.actor_valid has dtype {np.asarray(self.actor_valid).dtype}; it is a "
                 "mask and must be bool (e.g. np.isfinite(x) or an explicit .astype(bool))"
+            )
+        if np.asarray(self.instantaneous).dtype != np.bool_:
+            raise TypeError(
+                f"Scenario.instantaneous has dtype {np.asarray(self.instantaneous).dtype}; it "
+                "must be bool: True for a speed at k = 0, False for the last step's mean"
             )
         valid = np.asarray(self.actor_valid, bool)
         finite = ("ego", "ego_accel", "ego_size", "actor_speed", "actor_size", "d_lower",
@@ -324,6 +338,24 @@ class Scenario:
         if not np.all(np.isin(np.asarray(self.task), list(TASKS.values()))):
             raise ValueError("Scenario.task must be 0 (DTT) or 1 (FSPS)")
         return self
+
+
+def step_intervals(instantaneous: jax.Array, horizon: int, dt: float) -> jax.Array:
+    """(N,) the time over which each step's change of speed acts [s].
+
+    A plan's speeds are step means, (p_k - p_{k-1}) / dt, the speeds at the
+    steps' midpoints, so between two of them lies one dt. An instantaneous
+    initial speed (``Scenario.instantaneous``) is the speed at k = 0, half a
+    step before the first midpoint: the first step's acceleration is
+    (v_1 - v_0) / (dt / 2), the mean speed of the first step v_0 + a_1 dt / 2,
+    as for any continuous motion with constant acceleration over it. A step
+    mean (SUMO) is a full dt before it.
+
+    Args:
+      instantaneous: () bool; horizon: N; dt: [s].
+    """
+    first = jnp.where(instantaneous, 0.5 * dt, dt)
+    return jnp.full((horizon,), dt, jnp.float32).at[0].set(first)
 
 
 @flax.struct.dataclass

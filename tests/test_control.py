@@ -39,7 +39,9 @@ class LeadBrakes:
 
     def scene(self, ego, ego_accel):
         actors, speed = self.s[self.k] + self.v[self.k] * T, np.full(N + 1, self.v[self.k])
-        return stgjax.make_scenario(ego, actors[:, None, None] * [1.0, 0.0], speed[:, None])
+        # SUMO-like: the ego's speed is the last step's mean
+        positions = actors[:, None, None] * [1.0, 0.0]
+        return stgjax.make_scenario(ego, positions, speed[:, None], instantaneous=False)
 
     def advance(self, command):
         self.k += 1
@@ -104,7 +106,8 @@ def test_the_controller_state_is_a_pytree_and_a_step_is_pure():
     assert any(x.shape == (N + 1, 2) for x in leaves)  # the plan is a leaf
     flat, tree = jax.tree.flatten(one)
     again = jax.tree.unflatten(tree, flat)
-    _, c = ctrl.step(again, scene)
+    moved = scene.replace(ego=scene.ego.at[:2].set(one.plan[1]))  # the ego where it was sent
+    _, c = ctrl.step(again, moved)
     np.testing.assert_allclose(c.target, one.plan[2], atol=1e-5)  # the plan's next step
 
 

@@ -66,4 +66,5 @@ def test_speed_above_the_window_is_a_kinematic_violation():
     jump = np.stack([25 * T, 0 * T], 1)  # 20 -> 25 m/s in one step
     m = evaluate(jnp.asarray(jump, jnp.float32), sc, CFG)
     assert not bool(m.kinematic_ok) and not bool(m.feasible)
-    np.testing.assert_allclose(m.max_accel_long, 50.0, rtol=1e-3)
+    # from the speed at k = 0 to the first step's mean in half a step: 5 / 0.05
+    np.testing.assert_allclose(m.max_accel_long, 100.0, rtol=1e-3)

@@ -93,7 +93,9 @@ def test_the_loss_after_k_steps_is_below_the_first(long_plans):
     # safe-distance rule may cost more than an infeasible first iterate)
     best = np.min(history, axis=1)
     assert np.all(best <= history[:, 0] * (1 + 1e-5))
-    assert np.sum(best < 0.99 * history[:, 0]) >= 5
+    # by more than 1% in 3 of the 8 with the lane-keeping term (5 without it): the
+    # first iterate, kept in its lane, is already the best in more of them
+    assert np.sum(best < 0.99 * history[:, 0]) >= 3
 
 
 def test_more_steps_give_a_better_plan(long_plans):
@@ -170,7 +172,7 @@ def _attempt(r, sc, cfg, key, pulled):
 def test_the_pull_takes_the_first_start_toward_the_best_mfp_candidate():
     from stgjax.baselines import frenet
 
-    sc = SCENARIOS[1]
+    sc = SCENARIOS[2]
     key = jax.random.key(3)
     shifted, s0 = objective.shift(sc)
     target = frenet.best_candidate(shifted, PULL).positions.at[:, 0].add(s0)
@@ -209,7 +211,8 @@ def test_the_pull_takes_the_first_start_toward_the_best_mfp_candidate():
     again = objective.rollout(pulled.params, shifted, PULL)
     np.testing.assert_allclose(float(pulled.objective), float(again.loss), rtol=1e-5)
     # the early stop (patience 3) waits for the pull to fade (8 steps); the
-    # same start unpulled stops before (measured: 5 steps; the pulled one 10)
+    # same start unpulled stops before (measured on this scenario: 5 steps; the
+    # pulled one 10)
     assert int(pulled.steps) >= 8, int(pulled.steps)
     assert int(_attempt(jnp.int32(0), sc, PULL, key, False).steps) < 8
     # no pull: attempt 0 is the start seed's random draw, as without the MFP start
@@ -279,7 +282,31 @@ def test_objective_is_u_total_plus_the_comfort_term():
     u_total = stgjax.potentials.u_total(out.positions, shifted, cfg)
     np.testing.assert_allclose(out.u_total, u_total, rtol=1e-4)
     comfort = 0.01 * np.sum(np.asarray(jerk[1:]) ** 2)
-    np.testing.assert_allclose(out.loss, u_total + comfort, rtol=1e-3)
+    lane = cfg.lane_weight * np.sum(_lane_offset(out.positions[1:, 1], sc) ** 2)
+    np.testing.assert_allclose(out.loss, u_total + comfort + lane, rtol=1e-3)
+
+
+def _lane_offset(d, sc):
+    """(N,) |d - the nearest lane centre| [m], in numpy (independent of objective)."""
+    centres = np.asarray(sc.lane_centers)[np.asarray(sc.lane_valid)]
+    return np.min(np.abs(np.asarray(d)[:, None] - centres[None]), axis=1)
+
+
+def test_dtt_objective_adds_the_offset_from_the_nearest_lane_centre():
+    # one step by hand: lanes at -3.2, 0, 3.2; d = 1.0 is 1.0 m from the centre 0,
+    # d = 2.0 is 1.2 m from 3.2: lane_weight (1 + 1.44) = 0.5 * 2.44
+    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0])
+    np.testing.assert_allclose(
+        np.asarray(objective.lane_offset(jnp.asarray([1.0, 2.0, -3.2]), sc)), [1.0, 1.2, 0.0],
+        atol=1e-6,
+    )  # fmt: skip
+    params, _ = planner.init(sc, SMALL, jax.random.key(3))
+    shifted, _ = objective.shift(sc)
+    on = objective.rollout(params, shifted, SMALL.replace(lane_weight=2.0))
+    off = objective.rollout(params, shifted, SMALL.replace(lane_weight=0.0))
+    np.testing.assert_allclose(on.positions, off.positions)  # the term only costs
+    want = 2.0 * np.sum(_lane_offset(on.positions[1:, 1], sc) ** 2)
+    np.testing.assert_allclose(float(on.loss - off.loss), want, rtol=1e-4, atol=1e-6)
 
 
 # ------------------------------------------------------------------ the safety gap
@@ -310,7 +337,8 @@ def test_closing_in_on_a_lead_is_infeasible_for_any_trajectory_paper_rule():
     # constant deceleration a closes in by 10^2 / (2 a): 35.7 m at 1.4 m/s^2
     # (into the safety gap: infeasible), 17.9 m at 2.8 m/s^2 (outside: feasible)
     actors, speed = constant_speed_actors([40.0], [0.0], [10.0])
-    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], actors, speed)
+    # speeds by step means from the last step's mean (the speeds v_k below)
+    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], actors, speed, instantaneous=False)
     cfg = stgjax.PlannerConfig(safety="paper")
     fast = jnp.asarray(np.stack([20 * T, 0 * T], 1), jnp.float32)
     assert not bool(metrics.is_feasible(fast, sc, cfg))
@@ -342,11 +370,12 @@ def test_fsps_objective_adds_the_offset_from_the_path():
         + 0.5 * np.sum(np.asarray(out.positions[1:, 1]) ** 2)
     )
     np.testing.assert_allclose(out.loss, want, rtol=1e-3)
-    # DTT has no path to follow: the same weights, no offset term
+    # DTT has no path to follow: the same weights, the lane term instead of the path's
     dtt = objective.rollout(params, shifted.replace(task=jnp.int32(DTT)), cfg)
     _, _, jerk = metrics.kinematics(dtt.positions, shifted, cfg.dt)
     comfort = 0.01 * np.sum(np.asarray(jerk[1:]) ** 2)
-    np.testing.assert_allclose(dtt.loss, float(dtt.u_total) + comfort, rtol=1e-3)
+    lane = cfg.lane_weight * np.sum(_lane_offset(dtt.positions[1:, 1], sc) ** 2)
+    np.testing.assert_allclose(dtt.loss, float(dtt.u_total) + comfort + lane, rtol=1e-3)
 
 
 def test_fsps_plan_returns_to_the_path():

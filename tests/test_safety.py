@@ -163,7 +163,8 @@ def test_the_fail_safe_brakes_in_lane_when_no_plan_is_feasible():
     # a stopped car 5 m (bumper gap) ahead in every lane, the ego at 20 m/s:
     # nothing avoids it, the planner's plan is infeasible
     actors, speed = constant_speed_actors([9.5, 9.5, 9.5], [-3.2, 0.0, 3.2], [0.0, 0.0, 0.0])
-    sc = stgjax.make_scenario([0.0, 0.3, 20.0, 0.0], actors, speed)
+    # from a step-mean speed (SUMO's): a full a dt per step (test_kinematics: instantaneous)
+    sc = stgjax.make_scenario([0.0, 0.3, 20.0, 0.0], actors, speed, instantaneous=False)
     p = stgjax.plan(sc, SMALL)
     assert not bool(p.feasible)
     pos, failsafe = control.safeguard(p.positions, p.feasible, sc, SMALL)
@@ -277,7 +278,8 @@ def test_feasibility_keeps_either_sides_limits_at_the_edge_of_a_safe_distance():
     v = float(safety.rss_speed(gap + cfg.tolerance.gap / 2, v_lead, lim))  # d_safe = gap + 2.5 cm
     assert float(safety.safe_distance(v, v_lead, lim)) > gap
     actors, speed = constant_speed_actors([gap + 4.5], [0.0], [v_lead])  # bumper gap 25 m
-    sc = stgjax.make_scenario([0.0, 0.0, v, 0.0], actors, speed)
+    # the windows over a full step: the speed is the last step's mean
+    sc = stgjax.make_scenario([0.0, 0.0, v, 0.0], actors, speed, instantaneous=False)
 
     def window(slack):
         c = behavior.constraints_at(
@@ -302,7 +304,7 @@ def test_feasibility_keeps_either_sides_limits_at_the_edge_of_a_safe_distance():
     # inside's doubled rate, which the outside's comfort rate forbids
     v = float(safety.rss_speed(gap - cfg.tolerance.gap / 2, v_lead, lim))  # d_safe = gap - 2.5 cm
     assert float(safety.safe_distance(v, v_lead, lim)) < gap
-    sc = stgjax.make_scenario([0.0, 0.0, v, 0.0], actors, speed)
+    sc = stgjax.make_scenario([0.0, 0.0, v, 0.0], actors, speed, instantaneous=False)
     (lo_out, _), (lo_in, hi_in) = window(0.0), window(-cfg.tolerance.gap)
     v_next = lo_in  # braking at 6 m/s^2, the inside's floor ...
     assert v_next <= hi_in + 1e-6  # ... inside the inside's window
@@ -348,7 +350,7 @@ def test_the_heading_bound_by_hand():
     s = 0.5 * T
     d = 0.8 - 0.8 * np.cos(np.pi * T / 5.0)
     slide = jnp.asarray(np.stack([s, d], 1), jnp.float32)
-    free, bound = stgjax.PlannerConfig(), stgjax.PlannerConfig(heading_max=0.15)
+    free, bound = stgjax.PlannerConfig(heading_max=None), stgjax.PlannerConfig(heading_max=0.15)
     assert not np.any(np.asarray(metrics.kinematic_violations(slide, sc, free)))
     bad = np.flatnonzero(np.asarray(metrics.kinematic_violations(slide, sc, bound)))
     # the lateral speed passes 0.076 m/s (+ the 0.05 m/s tolerance) at t = 0.5 s

@@ -139,6 +139,8 @@ def assemble(arrays: dict[str, np.ndarray], metas: list[dict], task: int = 0):
         sl2015=f32(arrays["sl2015"]),
         sl2015_valid=jnp.ones((n,), bool),
         dt=jnp.full((n,), simulate.STEP, jnp.float32),
+        # SUMO's Euler update: a reported speed is the mean over the last step
+        instantaneous=jnp.zeros((n,), bool),
         meta=(("items", tuple(tuple(sorted(m.items())) for m in metas)),),
     )
     return batch.validate()

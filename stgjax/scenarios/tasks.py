@@ -272,6 +272,7 @@ def build(
         sl2015=sl2015,
         horizon=actors.shape[0] - 1,
         dt=simulate.STEP,
+        instantaneous=False,  # recorded from SUMO: the last step's mean speed
         max_actors=max_actors,
         meta=dict(task=task.name, actors=tuple(v.id for v in task.actors), net_file=str(net_file)),
     )
