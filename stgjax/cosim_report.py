@@ -95,7 +95,9 @@ def stress_markdown(results: list[dict], planners: tuple[str, ...] = PLANNERS) -
         for planner in planners:
             rows = [r for r in results if r["density"] == density and r.get("stress") == kind
                     and r["planner"] == planner and not r.get("error")]  # fmt: skip
-            engaged = [r for r in rows if r["events"] and r["events"][0].get("step") is not None]
+            engaged = [
+                r for r in rows if r.get("events") and r["events"][0].get("step") is not None
+            ]
             hit = [r for r in engaged if r["collision"] or r["collision_sim"]]
             avoidable = [r for r in engaged if r["events"][0].get("avoidable")]
             hit_avoidable = [r for r in hit if r["events"][0].get("avoidable")]

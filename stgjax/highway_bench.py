@@ -57,6 +57,11 @@ class Job:
         return f"{self.density}-{self.seed:03d}-{self.planner}{tail}"
 
 
+def _plain(value):
+    """A JSON value of an event's field (numpy scalars as Python numbers)."""
+    return value.item() if isinstance(value, np.generic) else value
+
+
 def _one(job: Job, out: str, keep_trajectory: bool = False) -> dict:
     """Runs one job in a worker; its JSON lands in OUT/runs."""
     from stgjax import highway, runs
@@ -72,6 +77,7 @@ def _one(job: Job, out: str, keep_trajectory: bool = False) -> dict:
         )  # fmt: skip
         result = dict(dataclasses.asdict(job), **runs.score(r, scene), ended=r.ended)
         result["index"] = job.seed
+        result["events"] = [{k: _plain(v) for k, v in e.items()} for e in r.events]
         result["replan_ms_median"] = float(np.median(r.replan_ms)) if r.replan_ms.size else None
         result["error"] = None
     except Exception as err:  # one failed run is reported, the others go on
