@@ -24,6 +24,7 @@ from stgjax import (
     planner,
     potentials,
     predict,
+    runs,
     safety,
     scenarios,
 )
@@ -75,6 +76,7 @@ __all__ = [
     "replan",
     "road",
     "rollout",
+    "runs",
     "safety",
     "scenarios",
     "scene_at",

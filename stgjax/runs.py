@@ -1,7 +1,8 @@
 """A closed-loop run in a live world (SUMO: ``cosim``; highway-env:
 ``highway``): what a world observes each step (``Observation``) and records
 (``LiveWorld``), the run it makes with the controller's decisions (``Run``,
-``pack``), and its scores (``score``).
+``pack``; ``from_arrays`` for any other world's trace), and its scores
+(``score``).
 
 "Lead" and "safe distance" are ``stgjax.safety``'s everywhere here, as in the
 planner and its feasibility test.
@@ -278,6 +279,77 @@ def pack(name: str, dt: float, world: LiveWorld, trace: control.Trace | None) ->
         dt=dt,
         ended=world.ended,
         **decisions,
+    )
+
+
+def from_arrays(
+    positions: Any,
+    actors: Any,
+    actor_speed: Any,
+    actor_size: Any,
+    dt: float,
+    *,
+    ego_speed: Any = None,
+    commands: Any = (),
+    planner: str = "custom",
+) -> Run:
+    """A ``Run`` of any world's trace, for ``score``: what a user's own loop
+    recorded, with no ``LiveWorld``.
+
+    Args:
+      positions: (T+1, 2) the ego's (s, d) as the world had it [m], k = 0 the start.
+      actors: (T+1, M) x 2 every other vehicle's (s, d), NaN where absent [m];
+        actor_speed: (T+1, M) along s [m/s]; actor_size: (M, 2) [m]; dt: [s].
+      ego_speed: (T+1,) [m/s] (default: the positions' step means, row 0 the first's).
+      commands: the ``control.Command`` of every executed step (the decisions'
+        fields: fail-safes, replans, their times); () when there are none.
+
+    Raises:
+      ValueError: naming an array whose shape does not fit ``positions``.
+    """
+    pos = np.asarray(positions, np.float64)
+    if pos.ndim != 2 or pos.shape[1] != 2 or len(pos) < 2:
+        raise ValueError(f"positions has shape {pos.shape}, expected (T+1, 2) with T >= 1")
+    n1 = len(pos)
+    sd = np.asarray(actors, np.float64).reshape(n1, -1, 2)
+    m = sd.shape[1]
+    speed = np.asarray(actor_speed, np.float64)
+    size = np.asarray(actor_size, np.float64).reshape(-1, 2)
+    if speed.shape != (n1, m) or size.shape != (m, 2):
+        raise ValueError(
+            f"actor_speed {speed.shape} and actor_size {size.shape} must be ({n1}, {m}) and "
+            f"({m}, 2) for actors of shape {sd.shape}"
+        )
+    if ego_speed is None:
+        v = np.diff(pos[:, 0]) / dt
+        ego_speed = np.concatenate([v[:1], v])
+    ego_speed = np.asarray(ego_speed, np.float64)
+    if ego_speed.shape != (n1,):
+        raise ValueError(f"ego_speed has shape {ego_speed.shape}, expected ({n1},)")
+    decided = [(k, c) for k, c in enumerate(commands) if c.decided]
+    field = lambda name: np.asarray([getattr(c, name) for _, c in decided], bool)  # noqa: E731
+    plans = np.asarray([c.plan for _, c in decided]) if decided else np.zeros((0, 0, 2))
+    return Run(
+        planner=planner,
+        positions=pos,
+        commanded=pos,
+        actors=sd,
+        actor_ids=tuple(f"a{i}" for i in range(m)),
+        actor_size=size,
+        actor_speed=speed,
+        sim_collision=np.zeros(n1 - 1, bool),
+        replans=np.asarray([k for k, _ in decided], int),
+        cold=field("cold"),
+        feasible=field("feasible"),
+        replan_ms=np.asarray([c.ms for _, c in decided], float),
+        conflict=np.zeros(len(decided), bool),
+        failsafe=field("failsafe"),
+        plans=plans,
+        predicted=np.zeros((len(decided), 0, 0, 2)),
+        ego_speed=ego_speed,
+        events=(),
+        dt=float(dt),
+        ended="duration",
     )
 
 

@@ -142,3 +142,19 @@ def test_the_names_an_adapter_needs_are_exported():
     for name in ("Controller", "Command", "closed_loop_config", "road", "scene_at", "predict",
                  "safety", "builders"):  # fmt: skip
         assert name in stgjax.__all__ and hasattr(stgjax, name), name
+
+
+def test_any_worlds_trace_is_scored_by_hand():
+    # the ego at 20 m/s 30 m behind a car at 15 m/s for 2 s, 5 m cars: the bumper
+    # gap closes from 25 to 15 m at 5 m/s, so the least TTC is 15 / 5 = 3 s at the end
+    t = np.arange(21) * DT
+    ego = np.stack([20.0 * t, 0 * t], 1)
+    car = np.stack([30.0 + 15.0 * t, 0 * t], 1)[:, None]
+    run = stgjax.runs.from_arrays(ego, car, np.full((21, 1), 15.0), [(5.0, 2.0)], dt=DT)
+    road = stgjax.road(LANES, 4.0, ego_size=(5.0, 2.0))
+    scores = stgjax.runs.score(run, road)
+    assert scores["ttc_min"] == pytest.approx(3.0, rel=1e-5)
+    assert scores["progress"] == pytest.approx(40.0)
+    assert not scores["collision"] and scores["lane_offset"] == 0.0
+    with pytest.raises(ValueError, match="actor_speed"):
+        stgjax.runs.from_arrays(ego, car, np.full((20, 1), 15.0), [(5.0, 2.0)], dt=DT)

@@ -28,3 +28,7 @@ def test_the_readme_adapter_loop_drives(capsys):
     assert not np.any(np.all(np.abs(cars - ego[:2]) < reach, axis=1))
     assert np.min(np.abs(ego[1] - np.array([-4.0, 0.0, 4.0]))) < 0.5
     assert "compiled in" in capsys.readouterr().out
+    # the scores of the trace, checked against it
+    scores = names["scores"]
+    assert scores["progress"] == pytest.approx(ego[0], abs=1e-6)
+    assert not scores["collision"] and scores["lane_offset"] < 0.5

@@ -77,6 +77,8 @@ def test_positions_agree_with_speeds(medium):
     fd = (s[:, 1:] - s[:, :-1]) / 0.1
     err = np.abs(fd - v[:, 1:])[both]
     assert np.percentile(err, 99) < 0.05 and err.size > 100
+    # so a SUMO speed is the mean over the step before it: the scenarios say so
+    assert not np.any(np.asarray(medium.instantaneous))
 
 
 def highway_raw(cache, seed=5):
