@@ -13,7 +13,10 @@ Planners: ``"STG"``, ``"MFP"``, ``"IDM"`` (highway-env's own IDM/MOBIL
 driver drives the ego: the reference), or a function ``Scenario -> (N+1, 2)``.
 
 The Frenet frame is that of the middle lane: s = x, d = y - y_middle (the
-road is straight; ``frenet.to_frenet`` gives the same, tested).
+road is straight; ``frenet.to_frenet`` gives the same, tested). The ego moves
+from commanded position to commanded position at the step's mean velocity,
+so its scenes' speeds are step means (``Scenario.instantaneous`` False), as
+SUMO's.
 
 Not for: SUMO (``cosim``).
 """
@@ -82,6 +85,9 @@ def template(env: Any, cfg: PlannerConfig) -> Scenario:
         reference_path=np.array([[0.0, y0], [ROAD_END, y0]]),
         horizon=cfg.horizon,
         dt=cfg.dt,
+        # the world moves the ego to the commanded positions and reports the
+        # executed step's velocity: its speed is the last step's mean
+        instantaneous=False,
         meta={"world": "highway-env"},
     )
 
