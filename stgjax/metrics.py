@@ -20,9 +20,11 @@ one for the scene's kind of initial speed (``types.step_intervals``).
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from stgjax import behavior, graph, potentials, safety
 from stgjax.config import PlannerConfig
@@ -196,6 +198,40 @@ def distance_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerCo
     return grows(safety.shortfall, scenario.actor_valid) | grows(
         safety.follower_shortfall, scenario.actor_valid & ~kept
     )
+
+
+RULES = ("finite", "collision", "road", "kinematic", "distance")
+
+
+def violations(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> dict:
+    """(N,) bool per rule of the feasibility test, step k -> k+1 at index k:
+    ``collision`` (``collisions``), ``road`` (the turned body off the road,
+    ``off_road``), ``kinematic`` (``kinematic_violations``, the road
+    included), ``distance`` (``distance_violations``) and ``finite``."""
+    vel, _, _ = kinematics(positions, scenario, cfg.dt)
+    return dict(
+        finite=~jnp.all(jnp.isfinite(positions[1:]), axis=-1),
+        collision=collisions(positions, scenario),
+        road=off_road(positions[1:], vel[1:], scenario, cfg.tolerance.road),
+        kinematic=kinematic_violations(positions, scenario, cfg),
+        distance=distance_violations(positions, scenario, cfg),
+    )
+
+
+def explain(
+    positions: Any, scenario: Scenario, cfg: PlannerConfig
+) -> tuple[str | None, int | None]:
+    """Why a trajectory is infeasible, on the host: (the first rule of
+    ``RULES`` that fails, the first step k of k -> k+1 where it does), or
+    (None, None) for a feasible one. ``road`` is named before ``kinematic``,
+    which includes it."""
+    bad = jax.device_get(violations(jnp.asarray(positions, jnp.float32), scenario, cfg))
+    first = {rule: np.flatnonzero(bad[rule]) for rule in RULES}
+    failing = [(int(k[0]), RULES.index(rule), rule) for rule, k in first.items() if k.size]
+    if not failing:
+        return None, None
+    step, _, rule = min(failing)
+    return rule, step
 
 
 def is_feasible(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> jax.Array:

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import DT, SMALL, T, traffic_scenario
+from conftest import DT, SMALL, T, constant_speed_actors, traffic_scenario
 
 import stgjax
 from stgjax import control, graph, metrics, types
@@ -136,3 +136,26 @@ def test_stg_plans_keep_the_turned_body_on_the_road():
         vel, _, _ = metrics.kinematics(pos, sc, DT)
         off = metrics.off_road(pos[1:], vel[1:], sc, SMALL.tolerance.road)
         assert not bool(jnp.any(off)), (i, np.where(off)[0])
+
+
+def test_explain_names_the_first_rule_that_fails_and_its_step():
+    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0])
+    cruise = np.stack([20.0 * T, 0 * T], 1)
+    assert metrics.explain(cruise, sc, SMALL) == (None, None)
+    # from k = 10 on the ego slides 2 m/s toward the left edge (d_upper 3.9 m):
+    # the turned body reaches past it first, then the lateral acceleration of
+    # k = 10 -> 11 is 20 m/s^2: kinematic at step 10, the road later
+    slide = cruise.copy()
+    slide[11:, 1] = 0.2 * np.arange(1, 41)
+    rule, step = metrics.explain(slide, sc, SMALL)
+    assert (rule, step) == ("kinematic", 10)
+    v = metrics.violations(jnp.asarray(slide, jnp.float32), sc, SMALL)
+    first_road = int(np.flatnonzero(np.asarray(v["road"]))[0])
+    # d + 2.25 sin(atan(0.1)) > 3.9 + 0.01 from d_k = 0.2 (k - 10): k - 10 >= 19
+    assert first_road == 10 + 18
+    # a car alongside in the next lane that jumps onto the ego at k = 5: a
+    # collision at step 4 -> 5, nothing before it
+    actors, speed = constant_speed_actors([0.0], [3.2], [20.0])
+    actors[5:, 0, 1] = 0.0
+    blocked = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], actors, speed)
+    assert metrics.explain(cruise, blocked, SMALL) == ("collision", 4)
