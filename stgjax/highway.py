@@ -105,15 +105,6 @@ class _Stress:
         self.limits, self.lane_width = template.limits, float(template.lane_width)
         self.records = [dict(kind=e.kind, time=e.time, actor=None) for e in self.events]
 
-    def _engage(self, rec: dict, i: int, gap: float, obs: runs.Observation, step: int) -> None:
-        v_e, v_a = obs.ego_speed, float(obs.along[i])
-        b = float(self.limits.a_brake)
-        if rec["kind"] == "brake":  # the lead stops: the ego must stop behind it
-            need = v_e**2 / (2 * b) - v_a**2 / (2 * float(self.limits.a_brake_lead))
-        else:  # the cut-in car holds its speed
-            need = max(v_e - v_a, 0.0) ** 2 / (2 * b)
-        rec.update(step=step, gap=gap, v_ego=v_e, v_actor=v_a, avoidable=bool(gap > need))
-
     @staticmethod
     def _brake(vehicle: Any, decel: float, final: float, dt: float) -> None:
         """From now on the vehicle keeps its lane and brakes at ``decel`` to ``final``."""
@@ -139,13 +130,10 @@ class _Stress:
                 i = int(np.argmin(np.where(lead, gap, np.inf)))
                 rec["actor"] = obs.ids[i]
                 self._brake(vehicles[obs.ids[i]], e.decel, e.speed, self.dt)
-                self._engage(rec, i, float(gap[i]), obs, k)
+                runs.engage(rec, i, float(gap[i]), obs, k, self.limits)
             elif e.kind == "cut_in" and obs.ids:  # armed until a car fits the gap
-                dd = obs.sd[:, 1] - obs.ego_sd[1]
-                side = (~lead) & (np.abs(dd) < 1.5 * self.lane_width) & (gap >= e.gap[0])
-                side &= gap <= e.gap[1]
-                if side.any():
-                    i = int(np.argmin(np.where(side, gap, np.inf)))
+                i = runs.cut_in_candidate(obs, lead, gap, self.lane_width, e.gap)
+                if i is not None:
                     car = vehicles[obs.ids[i]]
                     rec.update(actor=obs.ids[i], started=k)
                     car.enable_lane_change = False  # MOBIL may not take it back
@@ -153,7 +141,7 @@ class _Stress:
             if e.kind == "cut_in" and rec["actor"] in obs.ids and "step" not in rec:
                 i = obs.ids.index(rec["actor"])
                 if lead[i]:
-                    self._engage(rec, i, float(gap[i]), obs, k)
+                    runs.engage(rec, i, float(gap[i]), obs, k, self.limits)
 
 
 class HighwayWorld(runs.LiveWorld):

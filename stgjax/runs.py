@@ -104,6 +104,32 @@ def conflict(obs: Observation, ego_size, scenario: Scenario, cfg: PlannerConfig)
     return bool(overlap or np.any(lead & inside))
 
 
+def engage(record: dict, i: int, gap: float, obs: Observation, step: int, limits: Any) -> None:
+    """Records in ``record`` the step a scripted event (``cosim.Event``) met
+    the ego with actor ``i`` of ``obs`` at bumper gap ``gap`` [m], the speeds
+    then, and whether braking at the emergency ``limits.a_brake`` from then
+    avoids a collision: behind a lead braking to a stop (``"brake"``), or
+    behind a cut-in car that holds its speed."""
+    v_e, v_a = obs.ego_speed, float(obs.along[i])
+    b = float(limits.a_brake)
+    if record["kind"] == "brake":  # the lead stops: the ego must stop behind it
+        need = v_e**2 / (2 * b) - v_a**2 / (2 * float(limits.a_brake_lead))
+    else:  # the cut-in car holds its speed
+        need = max(v_e - v_a, 0.0) ** 2 / (2 * b)
+    record.update(step=step, gap=gap, v_ego=v_e, v_actor=v_a, avoidable=bool(gap > need))
+
+
+def cut_in_candidate(
+    obs: Observation, lead: np.ndarray, gap: np.ndarray, lane_width: float, window: tuple
+) -> int | None:
+    """The actor of ``obs`` that a cut-in event takes: the nearest one in a
+    next lane (not a lead, within 1.5 lane widths) whose bumper gap lies in
+    ``window`` (lo, hi) [m]; None when none fits."""
+    dd = obs.sd[:, 1] - obs.ego_sd[1]
+    side = (~lead) & (np.abs(dd) < 1.5 * lane_width) & (gap >= window[0]) & (gap <= window[1])
+    return int(np.argmin(np.where(side, gap, np.inf))) if side.any() else None
+
+
 class LiveWorld(abc.ABC):
     """The base of a ``control.World`` of a live simulator: what it saw, step
     by step (its observations, the positions commanded, its own collision

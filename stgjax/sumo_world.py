@@ -144,15 +144,6 @@ class _Events:
     def _path_actors(self, obs: runs.Observation) -> tuple[np.ndarray, np.ndarray]:
         return runs.lead_gaps(obs.ego_sd, self.ego_size, obs.sd, obs.size)
 
-    def _engage(self, rec: dict, i: int, gap: float, obs: runs.Observation, step: int) -> None:
-        v_e, v_a = obs.ego_speed, float(obs.along[i])
-        b = float(self.limits.a_brake)
-        if rec["kind"] == "brake":  # the lead stops: the ego must stop behind it
-            need = v_e**2 / (2 * b) - v_a**2 / (2 * float(self.limits.a_brake_lead))
-        else:  # the cut-in car holds its speed
-            need = max(v_e - v_a, 0.0) ** 2 / (2 * b)
-        rec.update(step=step, gap=gap, v_ego=v_e, v_actor=v_a, avoidable=bool(gap > need))
-
     def step(self, k: int, obs: runs.Observation) -> None:
         """Before SUMO's step k -> k+1, with the observation of step k."""
         import libsumo
@@ -168,13 +159,11 @@ class _Events:
                 self.braking[obs.ids[i]] = (e.decel, e.speed)
                 v.setSpeedMode(obs.ids[i], 0)
                 v.setLaneChangeMode(obs.ids[i], 0)
-                self._engage(rec, i, float(gap[i]), obs, k)
+                runs.engage(rec, i, float(gap[i]), obs, k, self.limits)
             elif e.kind == "cut_in" and obs.ids:  # armed until a car fits the gap
-                dd = obs.sd[:, 1] - obs.ego_sd[1]
-                side = (~lead) & (np.abs(dd) < 1.5 * self.lane_width) & (gap >= e.gap[0])
-                side &= gap <= e.gap[1]
-                if side.any():
-                    i = int(np.argmin(np.where(side, gap, np.inf)))
+                i = runs.cut_in_candidate(obs, lead, gap, self.lane_width, e.gap)
+                if i is not None:
+                    dd = obs.sd[:, 1] - obs.ego_sd[1]
                     rec["actor"] = obs.ids[i]
                     rec["started"] = k
                     v.setLaneChangeMode(obs.ids[i], 0)
@@ -182,7 +171,7 @@ class _Events:
             if e.kind == "cut_in" and rec["actor"] in obs.ids and "step" not in rec:
                 i = obs.ids.index(rec["actor"])
                 if lead[i]:
-                    self._engage(rec, i, float(gap[i]), obs, k)
+                    runs.engage(rec, i, float(gap[i]), obs, k, self.limits)
         for actor, (decel, final) in self.braking.items():
             if actor in obs.ids:
                 now = float(obs.along[obs.ids.index(actor)])

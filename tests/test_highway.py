@@ -111,3 +111,22 @@ def test_bench_arguments_are_named(capsys):
         with pytest.raises(SystemExit):
             highway_bench.parse(argv)
         assert words in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_stress_event_makes_highway_envs_lead_brake():
+    # highway-env's own driver keeps the ego (no planner to compile); 5 s in the
+    # ego's lead brakes at 8 m/s^2 to a stop
+    from stgjax import cosim
+
+    event = cosim.Event(time=5.0, kind="brake", decel=8.0, speed=0.0)
+    r, road = highway.run("medium", 0, "IDM", SMALL, duration=7.0, events=(event,))
+    (rec,) = r.events
+    assert rec["actor"] is not None and rec["step"] == 50
+    m = r.actor_ids.index(rec["actor"])
+    # 0.8 m/s less each step from the engaged step on (held at 0)
+    v = r.actor_speed[51:61, m]
+    np.testing.assert_allclose(np.diff(v), -0.8, atol=0.05)
+    # avoidability by hand: braking at 8 m/s^2 stops the ego behind the lead
+    need = rec["v_ego"] ** 2 / 16 - rec["v_actor"] ** 2 / 16
+    assert rec["avoidable"] == (rec["gap"] > need)
