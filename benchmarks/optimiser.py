@@ -88,7 +88,44 @@ def mfp_scores(batches, cfg):
     return out
 
 
-def row(label: str, cfg, batches, mfp, draws, rounds: int = 1) -> list[str]:
+def plans(cfg, batches, key):
+    """{density: (u (n,), feasible (n,))} of ``cfg``'s plans with ``key``."""
+    import stgjax
+    from stgjax import parallel, potentials
+
+    out = {}
+    for d, b in batches.items():
+        p = parallel.plan_batch(b, cfg, key)
+        ev = jax.vmap(stgjax.evaluate, in_axes=(0, 0, None))(p.positions, b, cfg)
+        u = jax.vmap(potentials.u_total, in_axes=(0, 0, None))(p.positions, b, cfg)
+        out[d] = (np.asarray(u), np.asarray(ev.feasible))
+    return out
+
+
+def reference(batches, base, draws=(1, 2, 3, 4), iters: int = 150):
+    """{density: (n,)} the lowest feasible U_total (inf: none) of a reference
+    with about 10x the default's compute: K = ``iters`` steps with no early
+    stop from each of ``draws`` random starts (start seeds), one start each."""
+    opt = dataclasses.replace(
+        base.optimiser, start="random", pull=0.0, starts=1, iters=iters, patience=10**6
+    )
+    best = {d: np.full(b.ego.shape[0], np.inf) for d, b in batches.items()}
+    for k in draws:
+        cfg = base.replace(optimiser=dataclasses.replace(opt, start_seed=k))
+        for d, (u, ok) in plans(cfg, batches, jax.random.key(k)).items():
+            best[d] = np.minimum(best[d], np.where(ok, u, np.inf))
+    return best
+
+
+def gap_cells(u, ok, ref) -> str:
+    """'median / p90 / max' of U_total minus the best of ``ref`` and the
+    plan itself (feasible only; an infeasible plan counts as inf)."""
+    best = np.minimum(ref, np.where(ok, u, np.inf))
+    gap = np.where(ok, u - best, np.inf)
+    return f"{np.median(gap):.2f} / {np.percentile(gap, 90):.2f} / {np.max(gap):.1f}"
+
+
+def row(label: str, cfg, batches, mfp, draws, rounds: int = 1, ref=None) -> list[str]:
     import stgjax
     from stgjax import objective, parallel, potentials, stats
 
@@ -123,7 +160,7 @@ def row(label: str, cfg, batches, mfp, draws, rounds: int = 1) -> list[str]:
                     np.median(np.asarray(x)[ok]) for x in (ev.risk, ev.discomfort, ev.distance)
                 )
                 cells.append(f"{risk:.2f} / {disc:.2f} / {dist:.1f}")
-    u_s, wins, spreads = [], [], []
+    u_s, wins, spreads, gaps = [], [], [], []
     for d in batches:
         u, ok = np.stack(per[d]["u"]), np.stack(per[d]["ok"])
         u_s.append(np.median(u[0][ok[0]]))
@@ -131,7 +168,12 @@ def row(label: str, cfg, batches, mfp, draws, rounds: int = 1) -> list[str]:
             stats.better_share(x, f, mfp[d]["u"], mfp[d]["ok"]) for x, f in zip(u, ok, strict=True)
         ]
         wins.append(f"{min(better):.0%}" + (f"-{max(better):.0%}" if len(draws) > 1 else ""))
-        spreads.append(f"{np.median(u.max(0) - u.min(0)):.2f}" if len(draws) > 1 else "-")
+        spread = u.max(0) - u.min(0)
+        spreads.append(
+            f"{np.median(spread):.2f} (max {spread.max():.1f})" if len(draws) > 1 else "-"
+        )
+        if ref is not None:
+            gaps.append(gap_cells(u[0], ok[0], ref[d]))
     return [
         label,
         f"{extra['feasible']}/{n}",
@@ -140,9 +182,10 @@ def row(label: str, cfg, batches, mfp, draws, rounds: int = 1) -> list[str]:
         " / ".join(spreads),
         *cells,
         f"{np.median(extra['offset']):.2f}",
-        f"{np.mean(extra['steps']):.1f}",
+        f"{np.mean(extra['steps']):.1f} / {np.median(extra['steps']):.0f}",
         f"{np.median(extra['best']):.0f}",
         f"{wall / n:.3f}",
+        *(["; ".join(gaps)] if ref is not None else []),
     ]
 
 
@@ -150,9 +193,10 @@ HEADER = (
     "| choice | STG feasible | median U_total (low / medium / high) | STG better than MFP "
     "(feasible first; range over draws) | U_total spread over draws (median) "
     "| low: risk / discomfort / distance | medium | high "
-    "| lane offset [m] (median of the plans' means) | steps used (mean) "
+    "| lane offset [m] (median of the plans' means) | steps used (mean / median) "
     "| best_iter (median) | s per plan |"
 )
+GAP_HEADER = " U_total gap to the reference (median / p90 / max; low; medium; high) |"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -174,6 +218,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--rounds", type=int, default=1, help="timed calls per batch; s per plan is the least"
     )
+    ap.add_argument(
+        "--reference", action="store_true",
+        help="add the gap to a reference with ~10x the compute (K = 150, no early stop, 4 draws)",
+    )  # fmt: skip
+    ap.add_argument("--weights", default=None, help="the trained start's file (None: shipped)")
     args = ap.parse_args(argv)
     if args.rounds < 1:
         ap.error(f"--rounds {args.rounds}: give at least 1 timed call per batch")
@@ -182,7 +231,9 @@ def main(argv: list[str] | None = None) -> int:
     from stgjax.config import MFPConfig
 
     base = stgjax.PlannerConfig()
+    base = base.replace(optimiser=dataclasses.replace(base.optimiser, weights=args.weights))
     batches = scenarios(args.seed, args.n)
+    ref = reference(batches, base) if args.reference else None
     mfp = mfp_scores(batches, base)
     draws = [int(k) for k in args.draws.split(",") if k.strip()] or [args.seed]
     mu = [np.median(mfp[d]["u"][mfp[d]["ok"]]) for d in DENSITIES]
@@ -283,13 +334,29 @@ def main(argv: list[str] | None = None) -> int:
         )
         for w, n, h, m in MODELS
     ]
-    for name in args.study.split(","):
-        print(f"### {name}\n\n{HEADER}\n|{'---|' * 12}")
-        for label, cfg in studies[name]:
-            print(
-                "| " + " | ".join(row(label, cfg, batches, mfp, draws, args.rounds)) + " |",
-                flush=True,
+    opt = base.optimiser
+    random = dataclasses.replace(opt, start="random")
+    studies["amortised"] = [
+        ("random starts, pulled toward MFP (before)", base.replace(optimiser=random)),
+        ("random starts, no MFP", base.replace(optimiser=dataclasses.replace(random, pull=0.0))),
+        *(
+            (
+                f"trained start, {n} start{'s' * (n > 1)}, K = {k}, patience {p}",
+                base.replace(
+                    optimiser=dataclasses.replace(
+                        opt, pull=0.0, starts=n, iters=k, patience=p, restarts=2
+                    )
+                ),
             )
+            for n, k, p in ((1, 0 + 1, 1), (1, 15, 5), (1, 30, 10), (2, 15, 5))
+        ),
+    ]
+    header = HEADER + (GAP_HEADER if ref is not None else "")
+    for name in args.study.split(","):
+        print(f"### {name}\n\n{header}\n|{'---|' * (12 + (ref is not None))}")
+        for label, cfg in studies[name]:
+            cells = row(label, cfg, batches, mfp, draws, args.rounds, ref)
+            print("| " + " | ".join(cells) + " |", flush=True)
         print()
     return 0
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from stgjax import start
 from stgjax.config import PlannerConfig
 from stgjax.types import Scenario
 
@@ -27,6 +28,8 @@ def check_inputs(scenario: Scenario, cfg: PlannerConfig, batched: bool) -> None:
 def _check_config(cfg: PlannerConfig) -> None:
     if not isinstance(cfg, PlannerConfig):
         raise ValueError(f"cfg must be a stgjax.PlannerConfig, got {type(cfg).__name__}")
+    if cfg.optimiser.start == "trained":  # a missing or mismatched file, named before jit
+        start.variables(cfg.optimiser.weights, cfg.model)
 
 
 def _check_scenario(scenario: Scenario, cfg: PlannerConfig, batched: bool) -> None:

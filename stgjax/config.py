@@ -158,36 +158,32 @@ class OptimiserConfig:
     """Online optimisation of the network weights for one scenario.
 
     Attributes:
-      iters: K, Adam steps inside the jitted plan.
+      start: ``"trained"`` (default): the first start is the amortised start
+        (``stgjax.start``), weights trained offline on this objective across
+        SUMO scenarios (``python -m stgjax.train``), so the online steps only
+        refine it and no draw moves it; ``"random"``: the paper's, a freshly
+        drawn network (from ``start_seed``).
+      weights: the trained start's file (None: the one shipped with the
+        package, ``start.SHIPPED``); its ``ModelConfig`` must be the
+        planner's (``start.WeightsError`` otherwise).
+      iters: K, the most Adam steps of an attempt inside the jitted plan.
       learning_rate: Adam step size.
       clip_norm: global gradient-norm clip applied before Adam.
-      restarts: when no iterate is feasible, re-initialise the weights (from
-        ``fold_in(key, r)``: the caller's key) and optimise again, at most this
-        many times.
+      restarts: while no plan is feasible, optimise again from random weights
+        drawn from ``fold_in(key, r)`` (the caller's key), at most this many
+        times.
       starts: initialisations always optimised, the best plan kept: (1) the
-        neutral plan pulled toward MFP's (``pull``; with ``pull = 0`` random
-        weights), (2) the neutral plan, (3 on) random weights. Their weights
-        are drawn from ``fold_in(key(start_seed), r)``, not from the caller's
-        key, so a plan that one of the starts makes feasible is the same for
-        every key. One start leaves the plan to the luck of the draw (median
-        high-density U_total 125-141 over four keys on 30 SUMO scenarios of
-        seed 7).
-      start_seed: the seed of the starts' weights (default 0). The draw still
-        moves a plan: over start seeds 0, 1, 2 a scenario's U_total spreads a
-        median 0.4-1.8 by density on the bench's seeds 0 and 11 (``python -m
-        stgjax.bench --start-seeds 0,1,2``).
-      pull: > 0 (default 0.3) [1/m^2]: the first start's steps also descend
-        this weight, fading linearly to 0 over ``pull_steps`` steps, times the
-        squared distance [m^2] summed over the horizon between the rollout and
-        the best MFP candidate (``baselines.frenet``): a continuation from
-        the neutral plan toward MFP's, judged on the plain objective. Every
-        key starts from the same plan, so the key moves the result less than
-        the start fitted to MFP's plan did (the default before). Chosen on
-        the tuning seeds 5 and 7 (``benchmarks/RESULTS.md``, "The start
-        pulled toward MFP's plan"): of weights 0.3-10 over 10-25 steps, 0.3
-        over 25 had the smallest key spread in every density but one and beat
-        MFP in >= 70% of the scenarios per density for every key. 0: no such
-        start, no MFP in the program.
+        first start (``start``; with ``pull > 0`` the neutral plan pulled
+        toward MFP's), (2) the neutral plan (``planner.neutral``), (3 on)
+        random weights from ``fold_in(key(start_seed), r)``, not from the
+        caller's key.
+      start_seed: the seed of the random starts' weights (default 0).
+      pull: > 0 [1/m^2]: the first start's steps also descend this weight,
+        fading linearly to 0 over ``pull_steps`` steps, times the squared
+        distance [m^2] summed over the horizon between the rollout and the
+        best MFP candidate (``baselines.frenet``), judged on the plain
+        objective. Default 0: no MFP in the program (the claim is STG
+        against MFP). Measured in ``benchmarks/RESULTS.md``.
       pull_steps: the steps over which the pull fades (default 25); the
         early stop waits for them.
       pull_grid: the MFP candidate grid of that start (``MFPConfig``; MFP's
@@ -197,6 +193,8 @@ class OptimiserConfig:
         ``patience`` consecutive steps; ``patience >= iters`` never stops early.
     """
 
+    start: Literal["trained", "random"] = "trained"
+    weights: str | None = None
     iters: int = 30
     learning_rate: float = 3e-3
     clip_norm: float = 10.0
@@ -230,6 +228,15 @@ class OptimiserConfig:
             )
         if not isinstance(self.restarts, int) or self.restarts < 0:
             raise ValueError(f"OptimiserConfig.restarts={self.restarts} must be an int >= 0")
+        if self.start not in ("trained", "random"):
+            raise ValueError(
+                f"OptimiserConfig.start={self.start!r}: use 'trained' (the shipped weights) "
+                "or 'random' (a drawn network, the paper's)"
+            )
+        if self.weights is not None and not isinstance(self.weights, str):
+            raise ValueError(
+                f"OptimiserConfig.weights={self.weights!r} must be a file path (str) or None"
+            )
         if not isinstance(self.pull_grid, MFPConfig):
             raise ValueError(
                 f"OptimiserConfig.pull_grid must be a stgjax.baselines.MFPConfig, got "
@@ -297,6 +304,12 @@ class PlannerConfig:
         0.2, 0.5 and 1 on SUMO seed 21 (``benchmarks/optimiser.py --study
         lane``), the smallest that keeps the plans' median mean offset under
         0.1 m without raising the median U_total.
+      edge_weight: in DTT, the weight of the offset beyond the outermost
+        lane centres, toward a road edge, added on top of ``lane_weight``:
+        ``edge_weight * sum_k e_k^2`` [1/m^2]. No lane lies there to change
+        into, yet a car alongside pushes the ego there through U_lat, whose
+        slope 2 b1 / (|dd| + 1)^3 at a lane's width outweighs the lane term's
+        at a few tenths of a metre. Default 2.0 (README, "Lane keeping").
       safety: the safe distance to a lead (``stgjax.safety``): ``"rss"``
         (default: the RSS distance with a response time and braking margins)
         or ``"paper"`` (Routine 1's constant s_safe).
@@ -326,6 +339,7 @@ class PlannerConfig:
     comfort: float = 2e-3
     path_weight: float = 0.5
     lane_weight: float = 0.5
+    edge_weight: float = 2.0
     safety: Literal["rss", "paper"] = "rss"
     safety_margin: float = 0.0
     model: ModelConfig = ModelConfig()
@@ -352,6 +366,7 @@ class PlannerConfig:
         _positive(self, "comfort", minimum=0.0)
         _positive(self, "path_weight", minimum=0.0)
         _positive(self, "lane_weight", minimum=0.0)
+        _positive(self, "edge_weight", minimum=0.0)
         if not (np.isfinite(self.road_margin) and self.road_margin >= 0):
             raise ValueError(f"PlannerConfig.road_margin={self.road_margin} must be >= 0 m")
         if self.heading_max is not None and not (0 < self.heading_max < np.pi / 2):
@@ -410,6 +425,7 @@ NUMBERS = (
     "comfort",
     "path_weight",
     "lane_weight",
+    "edge_weight",
 )
 
 

@@ -121,12 +121,15 @@ def rollout_sown(
     # DTT keeps a lane: the offset from the nearest lane centre costs lane_weight
     fsps = scenario.task == FSPS
     off_path = jnp.where(fsps, jnp.sum(ys[:, 1] ** 2), 0.0)
+    # (lane_weight) and, beyond the outermost lane centres, edge_weight more
     off_lane = jnp.where(fsps, 0.0, jnp.sum(lane_offset(ys[:, 1], scenario) ** 2))
+    off_edge = jnp.where(fsps, 0.0, jnp.sum(beyond_lanes(ys[:, 1], scenario) ** 2))
     loss = (
         u_total
         + cfg.comfort * jnp.sum(jerk**2)
         + cfg.path_weight * off_path
         + cfg.lane_weight * off_lane
+        + cfg.edge_weight * off_edge
     )
     return Rollout(positions, u_o, u_v, jerk, attention, u_total, loss), sown
 
@@ -136,6 +139,15 @@ def lane_offset(d: jax.Array, scenario: Scenario) -> jax.Array:
     valid lane centre [m]."""
     off = jnp.abs(d[..., None] - scenario.lane_centers)
     return jnp.min(jnp.where(scenario.lane_valid, off, jnp.inf), axis=-1)
+
+
+def beyond_lanes(d: jax.Array, scenario: Scenario) -> jax.Array:
+    """(...) how far lateral positions ``d`` (...) [m] lie beyond the
+    outermost valid lane centres, toward a road edge [m] (0 between them),
+    where no lane lies to change into."""
+    lo = jnp.min(jnp.where(scenario.lane_valid, scenario.lane_centers, jnp.inf))
+    hi = jnp.max(jnp.where(scenario.lane_valid, scenario.lane_centers, -jnp.inf))
+    return jnp.maximum(d - hi, 0.0) + jnp.maximum(lo - d, 0.0)
 
 
 def _step_inputs(scenario: Scenario, dt: float) -> tuple[jax.Array, ...]:

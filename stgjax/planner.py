@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from stgjax import checks, metrics, objective
+from stgjax import checks, metrics, objective, start
 from stgjax.baselines import frenet
 from stgjax.config import PlannerConfig
 from stgjax.model import STGNet
@@ -47,7 +47,7 @@ def optimiser(cfg: PlannerConfig, eps_root: float = 0.0) -> optax.GradientTransf
     return optax.apply_if_finite(optax.chain(optax.clip_by_global_norm(o.clip_norm), adam), 5)
 
 
-def _neutral(params: Any, on: jax.Array | bool) -> Any:
+def neutral(params: Any, on: jax.Array | bool) -> Any:
     """Zeroes the output layer (eq. 14) where ``on``: the softmax weights are
     then uniform, so every step takes the middle of its virtual-node windows
     (keep the lane's lateral speed, the middle of the reachable speeds)."""
@@ -56,10 +56,10 @@ def _neutral(params: Any, on: jax.Array | bool) -> Any:
 
 
 def _init(
-    scenario: Scenario, cfg: PlannerConfig, key: jax.Array, neutral: jax.Array | bool = False
+    scenario: Scenario, cfg: PlannerConfig, key: jax.Array, centred: jax.Array | bool = False
 ) -> tuple[Any, Any]:
     variables = STGNet(cfg.model).init(key, *objective.first_graph(scenario, cfg))
-    params = _neutral({"params": variables["params"]}, neutral)
+    params = neutral({"params": variables["params"]}, centred)
     return params, optimiser(cfg).init(params)
 
 
@@ -75,13 +75,20 @@ def _attempt_key(r: jax.Array, cfg: PlannerConfig, key: jax.Array) -> jax.Array:
 
 
 def _start(r: jax.Array, scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> tuple[Any, Any]:
-    """The weights and Adam state attempt ``r`` starts from (``plan_scenario``),
-    all from the weights of ``_attempt_key``: r = 0 those random weights, or
-    with ``pull > 0`` the neutral plan (pulled toward MFP's, ``_optimise``);
-    r = 1 the neutral plan (``_neutral``); r >= 2 the random weights. (r < 0,
-    a warm attempt, takes r = 0's shapes.)"""
-    neutral = (r == 1) | ((r == 0) & (cfg.optimiser.pull > 0))
-    params, _ = _init(scenario, cfg, _attempt_key(r, cfg, key), neutral)
+    """The weights and Adam state attempt ``r`` starts from (``plan_scenario``):
+    r = 0 the trained start (``start="trained"``: ``stgjax.start``), else the
+    neutral plan with ``pull > 0`` (pulled toward MFP's, ``_optimise``), else
+    random weights; r = 1 the neutral plan (``neutral``); r >= 2 random
+    weights, all drawn from ``_attempt_key``. (r < 0, a warm attempt, takes
+    r = 0's shapes.)"""
+    o = cfg.optimiser
+    trained = o.start == "trained"
+    centred = (r == 1) | ((r == 0) & (o.pull > 0) & (not trained))
+    params, _ = _init(scenario, cfg, _attempt_key(r, cfg, key), centred)
+    if trained:
+        saved = start.variables(o.weights, cfg.model)
+        saved = jax.tree.map(lambda w, p: jnp.asarray(w, p.dtype), saved, params)
+        params = _pick(r == 0, saved, params)
     return params, optimiser(cfg).init(params)
 
 
@@ -262,7 +269,7 @@ def plan_scenario(
     Optimises from ``starts`` initialisations, and while no iterate is
     feasible from more, up to ``1 + restarts`` in all, keeping the best plan
     (feasible first, then the lower objective). Attempts 0 and 1 start from
-    the neutral plan (``_neutral``: the middle of every window, lane- and
+    the neutral plan (``neutral``: the middle of every window, lane- and
     speed-keeping), attempt 0 pulled toward the best MFP candidate's plan for
     its first ``pull_steps`` steps (``_pull_target``; with ``pull = 0``
     attempt 0 is random weights instead), the others from random weights

@@ -33,7 +33,9 @@ T = np.arange(N + 1) * DT
 # with it).
 SMALL = stgjax.PlannerConfig(
     model=stgjax.ModelConfig(n_virtual=5, width=16, heads=2, mlp_hidden=32),
-    optimiser=stgjax.OptimiserConfig(iters=15, learning_rate=1e-2, starts=1, pull=0.0),
+    optimiser=stgjax.OptimiserConfig(
+        start="random", iters=15, learning_rate=1e-2, starts=1, pull=0.0
+    ),
 )
 
 

@@ -184,7 +184,7 @@ def test_the_pull_takes_the_first_start_toward_the_best_mfp_candidate():
     # attempt 0 starts from the neutral plan of its weights, those of the start
     # seed (0), whatever the key
     seeded = jax.random.fold_in(jax.random.key(0), 0)
-    neutral = planner._neutral(planner._init(sc, PULL, seeded)[0], True)
+    neutral = planner.neutral(planner._init(sc, PULL, seeded)[0], True)
     start, opt_state = planner._start(jnp.int32(0), sc, PULL, key)
     for a, b in zip(jax.tree.leaves(start), jax.tree.leaves(neutral), strict=True):
         np.testing.assert_array_equal(a, b)
@@ -282,7 +282,7 @@ def test_objective_is_u_total_plus_the_comfort_term():
     u_total = stgjax.potentials.u_total(out.positions, shifted, cfg)
     np.testing.assert_allclose(out.u_total, u_total, rtol=1e-4)
     comfort = 0.01 * np.sum(np.asarray(jerk[1:]) ** 2)
-    lane = cfg.lane_weight * np.sum(_lane_offset(out.positions[1:, 1], sc) ** 2)
+    lane = _lane_terms(out.positions[1:, 1], sc, cfg)
     np.testing.assert_allclose(out.loss, u_total + comfort + lane, rtol=1e-3)
 
 
@@ -290,6 +290,15 @@ def _lane_offset(d, sc):
     """(N,) |d - the nearest lane centre| [m], in numpy (independent of objective)."""
     centres = np.asarray(sc.lane_centers)[np.asarray(sc.lane_valid)]
     return np.min(np.abs(np.asarray(d)[:, None] - centres[None]), axis=1)
+
+
+def _lane_terms(d, sc, cfg):
+    """DTT's lane terms in numpy: lane_weight sum off^2 + edge_weight sum e^2,
+    e the distance beyond the outermost lane centres (independent of objective)."""
+    centres = np.asarray(sc.lane_centers)[np.asarray(sc.lane_valid)]
+    d = np.asarray(d)
+    beyond = np.maximum(d - centres.max(), 0) + np.maximum(centres.min() - d, 0)
+    return cfg.lane_weight * np.sum(_lane_offset(d, sc) ** 2) + cfg.edge_weight * np.sum(beyond**2)
 
 
 def test_dtt_objective_adds_the_offset_from_the_nearest_lane_centre():
@@ -302,10 +311,28 @@ def test_dtt_objective_adds_the_offset_from_the_nearest_lane_centre():
     )  # fmt: skip
     params, _ = planner.init(sc, SMALL, jax.random.key(3))
     shifted, _ = objective.shift(sc)
-    on = objective.rollout(params, shifted, SMALL.replace(lane_weight=2.0))
-    off = objective.rollout(params, shifted, SMALL.replace(lane_weight=0.0))
+    on = objective.rollout(params, shifted, SMALL.replace(lane_weight=2.0, edge_weight=0.0))
+    off = objective.rollout(params, shifted, SMALL.replace(lane_weight=0.0, edge_weight=0.0))
     np.testing.assert_allclose(on.positions, off.positions)  # the term only costs
     want = 2.0 * np.sum(_lane_offset(on.positions[1:, 1], sc) ** 2)
+    np.testing.assert_allclose(float(on.loss - off.loss), want, rtol=1e-4, atol=1e-6)
+
+
+def test_dtt_objective_adds_the_offset_beyond_the_outermost_lane_centres():
+    # by hand: lanes at -3.2, 0, 3.2; d = 4.0 is 0.8 m beyond 3.2, d = -3.5 is
+    # 0.3 m beyond -3.2, d = 1.0 lies between the centres
+    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0])
+    got = objective.beyond_lanes(jnp.asarray([4.0, -3.5, 1.0, 3.2]), sc)
+    np.testing.assert_allclose(np.asarray(got), [0.8, 0.3, 0.0, 0.0], atol=1e-6)
+    # the ego pushed toward the upper edge: the term costs edge_weight sum e^2
+    ego = stgjax.make_scenario([0.0, 3.6, 20.0, 0.4], lane_width=4.0)
+    params, _ = planner.init(ego, SMALL, jax.random.key(3))
+    shifted, _ = objective.shift(ego)
+    on = objective.rollout(params, shifted, SMALL.replace(edge_weight=3.0))
+    off = objective.rollout(params, shifted, SMALL.replace(edge_weight=0.0))
+    d = np.asarray(on.positions[1:, 1])
+    want = 3.0 * np.sum(np.maximum(d - 3.2, 0.0) ** 2)
+    assert want > 0.1  # the rollout does go beyond the outer centre
     np.testing.assert_allclose(float(on.loss - off.loss), want, rtol=1e-4, atol=1e-6)
 
 
@@ -374,7 +401,7 @@ def test_fsps_objective_adds_the_offset_from_the_path():
     dtt = objective.rollout(params, shifted.replace(task=jnp.int32(DTT)), cfg)
     _, _, jerk = metrics.kinematics(dtt.positions, shifted, cfg.dt)
     comfort = 0.01 * np.sum(np.asarray(jerk[1:]) ** 2)
-    lane = cfg.lane_weight * np.sum(_lane_offset(dtt.positions[1:, 1], sc) ** 2)
+    lane = _lane_terms(dtt.positions[1:, 1], sc, cfg)
     np.testing.assert_allclose(dtt.loss, float(dtt.u_total) + comfort + lane, rtol=1e-3)
 
 

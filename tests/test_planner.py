@@ -265,7 +265,7 @@ def test_neutral_start_takes_the_middle_of_every_window():
     # each step is the mean of its virtual nodes; on an empty road from the middle
     # lane the lateral window is symmetric and the ego keeps its lane
     sc = stgjax.make_scenario([0.0, 0.0, 18.0, 0.0])
-    params, _ = planner._init(sc, SMALL, jax.random.key(1), neutral=True)
+    params, _ = planner._init(sc, SMALL, jax.random.key(1), centred=True)
     out = objective.rollout(params, sc, SMALL)
     np.testing.assert_allclose(np.asarray(out.positions[:, 1]), 0.0, atol=1e-6)
     state = jnp.concatenate([sc.ego, sc.ego_accel])
