@@ -222,7 +222,14 @@ def main(argv: list[str] | None = None) -> int:
         "--reference", action="store_true",
         help="add the gap to a reference with ~10x the compute (K = 150, no early stop, 4 draws)",
     )  # fmt: skip
-    ap.add_argument("--weights", default=None, help="the trained start's file (None: shipped)")
+    ap.add_argument(
+        "--weights", default=None,
+        help="the trained start's file (None: shipped); --study weights: a comma list",
+    )  # fmt: skip
+    ap.add_argument(
+        "--programs", default="1:15:5",
+        help="--study weights: starts:K:patience of each row, comma list (e.g. 1:15:5,2:15:5)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     if args.rounds < 1:
         ap.error(f"--rounds {args.rounds}: give at least 1 timed call per batch")
@@ -231,9 +238,19 @@ def main(argv: list[str] | None = None) -> int:
     from stgjax.config import MFPConfig
 
     base = stgjax.PlannerConfig()
-    base = base.replace(optimiser=dataclasses.replace(base.optimiser, weights=args.weights))
+    files = (args.weights or "").split(",")
+    base = base.replace(optimiser=dataclasses.replace(base.optimiser, weights=files[0] or None))
     batches = scenarios(args.seed, args.n)
-    ref = reference(batches, base) if args.reference else None
+    ref = None
+    if args.reference:  # computed once per (seed, n) and kept
+        path = Path("results") / f"reference-seed{args.seed}-n{args.n}.npz"
+        if path.exists():
+            with np.load(path) as z:
+                ref = {d: z[d] for d in DENSITIES}
+        else:
+            ref = reference(batches, base)
+            path.parent.mkdir(exist_ok=True)
+            np.savez(path, **ref)
     mfp = mfp_scores(batches, base)
     draws = [int(k) for k in args.draws.split(",") if k.strip()] or [args.seed]
     mu = [np.median(mfp[d]["u"][mfp[d]["ok"]]) for d in DENSITIES]
@@ -350,6 +367,18 @@ def main(argv: list[str] | None = None) -> int:
             )
             for n, k, p in ((1, 0 + 1, 1), (1, 15, 5), (1, 30, 10), (2, 15, 5))
         ),
+    ]
+    studies["weights"] = [
+        (
+            f"{Path(f).stem}, {n} start{'s' * (n > 1)}, K = {k}, patience {p}",
+            base.replace(
+                optimiser=dataclasses.replace(
+                    opt, weights=f or None, pull=0.0, starts=n, iters=k, patience=p
+                )
+            ),
+        )
+        for f in files
+        for n, k, p in (tuple(map(int, x.split(":"))) for x in args.programs.split(","))
     ]
     header = HEADER + (GAP_HEADER if ref is not None else "")
     for name in args.study.split(","):

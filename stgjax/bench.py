@@ -26,7 +26,7 @@ import jax
 import numpy as np
 
 from stgjax import atomic, bench_plan, stats
-from stgjax.bench_report import METRICS, PAPER, PLANNERS, figures, markdown, table
+from stgjax.bench_report import METRICS, PAPER, PLANNERS, figures, gap_figure, markdown, table
 
 SCORES = (*METRICS, "u_total")  # U_total: eq. (21), the objective all planners are ranked by
 
@@ -70,16 +70,20 @@ class BenchConfig:
     )
     # OptimiserConfig.start_seed values (None: the config's); the first is Table II's
     start_seeds: tuple[int, ...] | None = None
+    random_start: bool = True  # also STG from the paper's random start, beside the default
+    reference: bool = False  # the gap to a reference with ~10x the compute
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> BenchConfig:
         lists = {"keys", "start_seeds"}
-        names = {f.name for f in dataclasses.fields(cls)} - {"figures", "densities", *lists}
+        flags = {"figures", "densities", "random_start", *lists}
+        names = {f.name for f in dataclasses.fields(cls)} - flags
         return cls(
             **{k: getattr(args, k) for k in names},
             **{k: tuple(getattr(args, k)) if getattr(args, k) else None for k in lists},
             densities=tuple(args.densities),
             figures=not args.no_figures,
+            random_start=not args.no_random_start,
         )
 
     def planner(self):
@@ -212,9 +216,13 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
         )
         positions = [_with_start_seed(all_sc, cfg, key, s).positions for s in seeds[1:]]
         seed_spread, phase = _spread(batches, all_sc, cfg, per_all, positions), "start_seeds"
+    default = (per_all["STG"], plans, timing)
+    starts, phase = _starts(bc, batches, all_sc, cfg, key, devices, clock, default, per_all, phase)
     clock.done(phase, f"drawing the figures into {bc.out}" if bc.figures else None, "figures")
     if bc.figures and jax.process_index() == 0:
         figures(Path(bc.out), batches, all_sc, plans, mfp_plans, per_scenario, failures)
+        if starts.get("gaps"):
+            gap_figure(Path(bc.out) / "gap.png", starts["gaps"])
     clock.done("figures")
     return {
         "machine": {
@@ -241,6 +249,7 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
         },
         "results": results,
         "statistics": statistics,
+        "starts": {k: v for k, v in starts.items() if k != "gaps"},
         "key_spread": spread,
         "start_seed_spread": seed_spread,
         "timing": dict(timing, phases_s=clock.phases),
@@ -248,6 +257,59 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
         "stg_failures": failures,
         "per_scenario": per_scenario,
     }
+
+
+def _starts(
+    bc, batches, all_sc, cfg, key, devices, clock, default, per_all, phase
+) -> tuple[dict, str]:
+    """The default start beside the paper's random start (``random_start``)
+    and, with ``reference``, both plans' U_total gap to the reference
+    (``bench_plan.reference_u``), per density."""
+    rows = {"default": default}
+    if bc.random_start:
+        clock.done(phase, "STG from the paper's random start (a compile)", "random_start")
+        rc = bench_plan.random_start(cfg)
+        p, timing, _ = bench_plan.plan_stg(all_sc, rc, key, devices, clock)
+        rows["random start"] = (bench_plan.metrics_table(p.positions, all_sc, cfg), p, timing)
+        phase = "random_start"
+    ref = None
+    if bc.reference:
+        draws = ", ".join(map(str, bench_plan.REFERENCE_DRAWS))
+        clock.done(
+            phase,
+            f"the reference: K = {bench_plan.REFERENCE_ITERS} with no early stop from start seeds "
+            f"{draws}",
+            "reference",
+        )
+        ref, phase = bench_plan.reference_u(all_sc, cfg, devices, clock), "reference"
+    out: dict = {"densities": {}, "gaps": {}}
+    mfp = per_all["MFP"]
+    begin = 0
+    for density, b in batches.items():
+        sl = slice(begin, begin + b.ego.shape[0])
+        begin = sl.stop
+        per = out["densities"][density] = {}
+        for name, (m, *_) in rows.items():
+            ok, u = m["feasible"][sl], m["u_total"][sl]
+            per[name] = {
+                "feasible": int(np.sum(ok)),
+                "u_total_median": float(np.median(u[ok])) if ok.any() else None,
+                "better_than_mfp": stats.better_share(
+                    u, ok, mfp["u_total"][sl], mfp["feasible"][sl]
+                ),
+            }
+            if ref is not None:
+                g = bench_plan.gap(u, ok, ref[sl])
+                per[name]["gap"] = bench_plan.gap_summary(g)
+                out["gaps"].setdefault(name, {})[density] = g.tolist()
+    for name, (_, p, timing) in rows.items():
+        steps = np.asarray(p.steps)
+        out[name] = {
+            "steps_median": float(np.median(steps)),
+            "steps_mean": float(np.mean(steps)),
+            "stg_wall_s": timing["stg_wall_s"],
+        }
+    return out, phase
 
 
 def _seeded(cfg, seed: int):
@@ -312,6 +374,15 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         "scenario (the first seed's plans make Table II; default: the config's 0)",
     )  # fmt: skip
     parser.add_argument("--densities", default="low,medium,high", help="comma list")
+    parser.add_argument(
+        "--no-random-start", action="store_true",
+        help="skip STG from the paper's random start (reported beside the default)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--reference", action="store_true",
+        help="the U_total gap per scenario to a reference with ~10x the compute (K = 150, no "
+        "early stop, from 4 random starts), in the report and gap.png",
+    )  # fmt: skip
     parser.add_argument(
         "--virtual-nodes", choices=("kinematic", "paper"), default="kinematic",
         help="kinematic: reachable windows (feasible by construction); paper: eqs. (5)-(10)",

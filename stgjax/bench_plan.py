@@ -9,6 +9,7 @@ Not for: the report (``bench_report``) or the command line (``bench``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -219,3 +220,46 @@ def cpu_name() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+# the reference of --reference: about 10x the default's compute
+REFERENCE_DRAWS = (1, 2, 3, 4)
+REFERENCE_ITERS = 150
+
+
+def random_start(cfg):
+    """``cfg`` with the paper's start: a drawn network (no trained weights, no MFP)."""
+    return cfg.replace(optimiser=dataclasses.replace(cfg.optimiser, start="random", pull=0.0))
+
+
+def reference_u(all_sc, cfg, devices, clock: Clock) -> np.ndarray:
+    """(n,) the lowest feasible U_total (inf: none) that a reference with about
+    10x the default's compute finds: from each of ``REFERENCE_DRAWS`` random
+    starts (start seeds), ``REFERENCE_ITERS`` steps with no early stop."""
+    ref = dataclasses.replace(
+        random_start(cfg).optimiser, starts=1, iters=REFERENCE_ITERS, patience=10**6
+    )
+    best = np.full(all_sc.ego.shape[0], np.inf)
+    for k in REFERENCE_DRAWS:
+        rcfg = cfg.replace(optimiser=dataclasses.replace(ref, start_seed=k))
+        plans, _, _ = plan_stg(all_sc, rcfg, jax.random.key(k), devices, clock)
+        m = metrics_table(plans.positions, all_sc, cfg)
+        best = np.minimum(best, np.where(m["feasible"], m["u_total"], np.inf))
+    return best
+
+
+def gap(u: np.ndarray, feasible: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """(n,) U_total minus the best of the reference and the plan itself; inf
+    where the plan is infeasible."""
+    best = np.minimum(reference, np.where(feasible, u, np.inf))
+    return np.where(feasible, u - best, np.inf)
+
+
+def gap_summary(g: np.ndarray) -> dict[str, float]:
+    """Median, 90th percentile and max of a density's gaps, and the infeasible count."""
+    return {
+        "median": float(np.median(g)),
+        "p90": float(np.percentile(g, 90)),
+        "max": float(np.max(g)),
+        "infeasible": int(np.sum(~np.isfinite(g))),
+    }

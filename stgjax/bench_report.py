@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from stgjax import stats
+from stgjax import atomic, stats
 
 PAPER = {  # Table II: median discomfort [m/s^3], risk, distance [m]; success rate
     "low": {
@@ -115,6 +115,7 @@ def markdown(report: dict) -> str:
                 "",
             )
         ),
+        *starts_markdown(report.get("starts")),
         "## Timing",
         "",
         f"- STG compile: {t['compile_s']:.1f} s"
@@ -178,3 +179,64 @@ def figures(out: Path, batches, all_sc, plans, mfp_plans, per_scenario, failures
             path,
         )
         f["figure"] = str(path)
+
+
+def starts_markdown(starts: dict | None) -> list[str]:
+    """The default start beside the paper's random start, and their gaps to
+    the reference (``bench._starts``), as Markdown lines (none without)."""
+    if not starts or len(next(iter(starts["densities"].values()))) < 2 and not _has_gap(starts):
+        return []
+    names = list(next(iter(starts["densities"].values())))
+    gap = _has_gap(starts)
+    head = "| density | start | feasible | median U_total | better than MFP |"
+    head += " U_total gap to the reference: median / p90 / max |" if gap else ""
+    lines = ["## The start", "", head, "|---" * (5 + gap) + "|"]
+    for density, per in starts["densities"].items():
+        for name in names:
+            r = per[name]
+            u = "-" if r["u_total_median"] is None else f"{r['u_total_median']:.1f}"
+            cells = [density, name, str(r["feasible"]), u, f"{r['better_than_mfp']:.0%}"]
+            if gap:
+                g = r["gap"]
+                cells.append(
+                    f"{g['median']:.2f} / {g['p90']:.2f} / {g['max']:.1f}"
+                    + (f" ({g['infeasible']} infeasible)" if g["infeasible"] else "")
+                )
+            lines.append("| " + " | ".join(cells) + " |")
+    for name in names:
+        if name in starts:
+            t = starts[name]
+            lines.append(
+                f"\n{name}: optimiser steps per plan median {t['steps_median']:.0f} (mean "
+                f"{t['steps_mean']:.1f}), {t['stg_wall_s']:.1f} s for the batch."
+            )
+    return [*lines, ""]
+
+
+def _has_gap(starts: dict) -> bool:
+    return any("gap" in r for per in starts["densities"].values() for r in per.values())
+
+
+def gap_figure(path: Path, gaps: dict[str, dict[str, list[float]]]) -> Path:
+    """Histograms of the per-scenario U_total gap to the reference, one panel
+    per density, one series per start (infeasible plans counted in the title)."""
+    import matplotlib.pyplot as plt
+
+    densities = list(next(iter(gaps.values())))
+    fig, axes = plt.subplots(1, len(densities), figsize=(4 * len(densities), 3), squeeze=False)
+    for ax, d in zip(axes[0], densities, strict=True):
+        finite = {n: np.asarray(g[d])[np.isfinite(g[d])] for n, g in gaps.items()}
+        top = max([1.0, *(float(x.max()) for x in finite.values() if x.size)])
+        bins = np.linspace(0.0, top, 25)
+        for name, x in finite.items():
+            ax.hist(np.clip(x, 0, top), bins=bins, alpha=0.6, label=name)
+        lost = {n: int(np.sum(~np.isfinite(g[d]))) for n, g in gaps.items()}
+        ax.set_title(f"{d} (infeasible: " + ", ".join(f"{n} {k}" for n, k in lost.items()) + ")")
+        ax.set_xlabel("U_total gap to the reference")
+        ax.set_ylabel("scenarios")
+    axes[0][0].legend()
+    fig.tight_layout()
+    with atomic.replacing(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    return path

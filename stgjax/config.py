@@ -167,6 +167,9 @@ class OptimiserConfig:
         package, ``start.SHIPPED``); its ``ModelConfig`` must be the
         planner's (``start.WeightsError`` otherwise).
       iters: K, the most Adam steps of an attempt inside the jitted plan.
+        The defaults (K = 10, patience 4, two starts: the trained start and
+        the neutral plan) refine the trained start; chosen on SUMO seed 303
+        (``benchmarks/RESULTS.md``, "The amortised start").
       learning_rate: Adam step size.
       clip_norm: global gradient-norm clip applied before Adam.
       restarts: while no plan is feasible, optimise again from random weights
@@ -195,13 +198,13 @@ class OptimiserConfig:
 
     start: Literal["trained", "random"] = "trained"
     weights: str | None = None
-    iters: int = 30
+    iters: int = 10
     learning_rate: float = 3e-3
     clip_norm: float = 10.0
     restarts: int = 2
     starts: int = 2
     start_seed: int = 0
-    pull: float = 0.3
+    pull: float = 0.0
     pull_steps: int = 25
     pull_grid: MFPConfig = MFPConfig()
     patience: int = 10

@@ -76,7 +76,7 @@ def _attempt_key(r: jax.Array, cfg: PlannerConfig, key: jax.Array) -> jax.Array:
 
 def _start(r: jax.Array, scenario: Scenario, cfg: PlannerConfig, key: jax.Array) -> tuple[Any, Any]:
     """The weights and Adam state attempt ``r`` starts from (``plan_scenario``):
-    r = 0 the trained start (``start="trained"``: ``stgjax.start``), else the
+    r = 0 the best trained start (``start="trained"``: ``_trained``), else the
     neutral plan with ``pull > 0`` (pulled toward MFP's, ``_optimise``), else
     random weights; r = 1 the neutral plan (``neutral``); r >= 2 random
     weights, all drawn from ``_attempt_key``. (r < 0, a warm attempt, takes
@@ -86,10 +86,24 @@ def _start(r: jax.Array, scenario: Scenario, cfg: PlannerConfig, key: jax.Array)
     centred = (r == 1) | ((r == 0) & (o.pull > 0) & (not trained))
     params, _ = _init(scenario, cfg, _attempt_key(r, cfg, key), centred)
     if trained:
-        saved = start.variables(o.weights, cfg.model)
-        saved = jax.tree.map(lambda w, p: jnp.asarray(w, p.dtype), saved, params)
-        params = _pick(r == 0, saved, params)
+        params = jax.lax.cond(r == 0, lambda: _trained(scenario, cfg, params), lambda: params)
     return params, optimiser(cfg).init(params)
+
+
+def _trained(scenario: Scenario, cfg: PlannerConfig, like: Any) -> Any:
+    """The best of the M trained networks (``stgjax.start``) on ``scenario``:
+    each rolled out once, feasible first, then the lower objective."""
+    stacked = start.variables(cfg.optimiser.weights, cfg.model)
+    stacked = jax.tree.map(lambda w, p: jnp.asarray(w, p.dtype), stacked, like)
+    shifted, _ = objective.shift(scenario)
+
+    def score(v):
+        out = objective.rollout(v, shifted, cfg)
+        return metrics.is_feasible(out.positions, shifted, cfg), out.loss
+
+    ok, loss = jax.lax.map(score, stacked)
+    best = jnp.where(jnp.any(ok), jnp.argmin(jnp.where(ok, loss, jnp.inf)), jnp.argmin(loss))
+    return jax.tree.map(lambda x: x[best], stacked)
 
 
 def _pull_target(

@@ -8,12 +8,18 @@ same unsupervised loss (``objective.rollout``'s, no labels) over many
 scenarios is already a good plan for a new one: the online steps then only
 refine it, and the start is the same for every call.
 
+A file holds M networks (their variables stacked on a leading axis),
+trained together as multiple choice (``stgjax.train``: each scenario's loss
+is that of its best network), so that they learn different manoeuvres; the
+planner rolls each out once and refines the best (``planner._start``).
+
 The network's parameters depend on ``ModelConfig`` alone (actors are
 sum-pooled, the virtual nodes are ``n_virtual`` per direction), not on a
 scenario's padding, so one file serves every padding of its model.
 
 File format: flax's msgpack of ``{"format": FORMAT, "model": {ModelConfig
-field: value}, "info": {...}, "variables": {"params": ...}}``.
+field: value}, "info": {...}, "variables": {"params": ...}}``, every array
+with the leading axis M.
 """
 
 from __future__ import annotations
@@ -46,8 +52,9 @@ def _model_dict(model: ModelConfig) -> dict[str, Any]:
 
 
 def save(path: str | Path, variables: Any, model: ModelConfig, info: dict | None = None) -> Path:
-    """Writes ``variables`` (``{"params": ...}``) of a ``model`` network to
-    ``path`` atomically, with ``info`` (how they were trained)."""
+    """Writes ``variables`` (``{"params": ...}``, each array (M, ...): M
+    networks of ``model``) to ``path`` atomically, with ``info`` (how they
+    were trained)."""
     host = jax.tree.map(np.asarray, variables)
     blob = {"format": FORMAT, "model": _model_dict(model), "info": info or {}, "variables": host}
     return atomic.write_bytes(path, flax.serialization.msgpack_serialize(blob))
@@ -77,8 +84,8 @@ def read(path: str | Path) -> dict[str, Any]:
 
 
 def load(path: str | Path, model: ModelConfig) -> Any:
-    """The variables (``{"params": ...}``, numpy arrays) in ``path``, checked
-    against ``model``.
+    """The variables (``{"params": ...}``, numpy arrays (M, ...)) in ``path``,
+    checked against ``model``.
 
     Raises:
       WeightsError: the file's network is another ``ModelConfig`` (names each

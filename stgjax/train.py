@@ -3,8 +3,8 @@
 One network is fitted, by Adam on minibatches, to the mean of the planner's
 own objective (``objective.rollout``'s loss: U_total plus the comfort, lane
 and edge terms; unsupervised, no labels) over SUMO driving-through-traffic
-scenarios of seeds that no benchmark, test or tuning run uses (301 and 302 by
-default). The planner's online steps then start from these weights
+scenarios of seeds that no benchmark, test or tuning run uses (301, 302 and
+304-307 by default; 303 is the tuning seed of the online steps). The planner's online steps then start from these weights
 (``OptimiserConfig.start="trained"``, ``stgjax.start``).
 
 Seeded and on CPU: the same arguments give the same file. Writes the weights
@@ -45,24 +45,39 @@ class TrainConfig:
     seed: the network's initialisation and the minibatch order.
     validation: the share of scenarios held out for the validation curve.
     eval_every: steps between validation losses.
+    loss: ``"log"`` (default) the mean of log(objective), each scenario's
+      relative improvement weighted alike; ``"mean"`` the mean objective,
+      which the few dense scenes with the largest objectives dominate.
+    starts: M networks trained as multiple choice: a scenario's loss is its
+      best network's, so each learns the scenes (the manoeuvres) it serves
+      best; ``share`` of the gradient goes to the others, so none is left
+      untrained. Network 0 starts from the neutral plan, the others from
+      drawn weights.
     """
 
-    seeds: tuple[int, ...] = (301, 302)
+    seeds: tuple[int, ...] = (301, 302, 304, 305, 306, 307)
     n_per_density: int = 100
-    steps: int = 1500
+    steps: int = 3000
     batch: int = 16
     learning_rate: float = 1e-3
     seed: int = 0
     validation: float = 0.1
     eval_every: int = 50
+    loss: str = "log"
+    starts: int = 4
+    share: float = 0.05
 
     def __post_init__(self):
-        for name in ("n_per_density", "steps", "batch", "eval_every"):
+        for name in ("n_per_density", "steps", "batch", "eval_every", "starts"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"TrainConfig.{name}={value!r} must be an int >= 1")
         if not 0.0 <= self.validation < 1.0:
             raise ValueError(f"TrainConfig.validation={self.validation} must be in [0, 1)")
+        if self.loss not in ("log", "mean"):
+            raise ValueError(f"TrainConfig.loss={self.loss!r}: use 'log' or 'mean'")
+        if not 0.0 <= self.share <= 1.0:
+            raise ValueError(f"TrainConfig.share={self.share} must be in [0, 1]")
         if not self.learning_rate > 0:
             raise ValueError(f"TrainConfig.learning_rate={self.learning_rate} must be > 0")
 
@@ -74,23 +89,47 @@ def planner_config(cfg: PlannerConfig | None = None) -> PlannerConfig:
     return cfg.replace(optimiser=dataclasses.replace(cfg.optimiser, start="random"))
 
 
-def batch_loss_and_grad(variables: Any, batch: Scenario, cfg: PlannerConfig):
-    """(mean loss (), its gradient) over a batch (B, ...) of scenarios:
-    ``objective.loss_and_grad`` per scenario, vmapped. Traceable."""
-    losses, grads = jax.vmap(objective.loss_and_grad, in_axes=(None, 0, None))(
-        variables, batch, cfg
-    )
-    return jnp.mean(losses), jax.tree.map(lambda g: jnp.mean(g, 0), grads)
+def batch_loss_and_grad(
+    stacked: Any, batch: Scenario, cfg: PlannerConfig, log: bool = True, share: float = 0.05
+):
+    """(the mean of each scenario's best objective (), the gradient of the
+    training loss) for M networks ``stacked`` (each array (M, ...)) over a
+    batch (B, ...) of scenarios. ``objective.loss_and_grad`` per network and
+    scenario; a scenario weighs 1 - share on its best network and share / (M
+    - 1) on each other (all on the one network when M = 1); with ``log`` the
+    loss is log(objective), so a scenario's gradient is divided by its
+    objective (> 0: the potentials are). Traceable."""
+    per = jax.vmap(objective.loss_and_grad, in_axes=(None, 0, None))
+    losses, grads = jax.vmap(per, in_axes=(0, None, None))(stacked, batch, cfg)  # (M, B)
+    m = losses.shape[0]
+    best = jax.nn.one_hot(jnp.argmin(losses, axis=0), m, axis=0)  # (M, B)
+    w = best if m == 1 else (1.0 - share) * best + share / (m - 1) * (1.0 - best)
+    if log:
+        w = w / jnp.maximum(losses, 1e-3)
+    b = losses.shape[1]
+    grads = jax.tree.map(lambda g: jnp.einsum("mb,mb...->m...", w, g) / b, grads)
+    return jnp.mean(jnp.min(losses, axis=0)), grads
 
 
-def batch_loss(variables: Any, batch: Scenario, cfg: PlannerConfig) -> jax.Array:
-    """(B,) each scenario's objective from ``variables`` with no online step."""
+def batch_loss(stacked: Any, batch: Scenario, cfg: PlannerConfig) -> jax.Array:
+    """(B,) each scenario's objective from its best of the M networks
+    ``stacked`` (each array (M, ...)), with no online step."""
 
     def one(sc):
         shifted, _ = objective.shift(sc)
-        return objective.rollout(variables, shifted, cfg).loss
+        losses = jax.vmap(lambda v: objective.rollout(v, shifted, cfg).loss)(stacked)
+        return jnp.min(losses)
 
     return jax.lax.map(one, batch)
+
+
+def init_starts(single: Scenario, cfg: PlannerConfig, tc: TrainConfig) -> Any:
+    """(M, ...) the networks' initial variables: network 0 the neutral plan
+    (``planner.neutral``), network m > 0 drawn from ``fold_in(key(seed), m)``."""
+    key = jax.random.key(tc.seed)
+    nets = [planner.init(single, cfg, jax.random.fold_in(key, m))[0] for m in range(tc.starts)]
+    nets[0] = planner.neutral(nets[0], True)
+    return jax.tree.map(lambda *x: jnp.stack(x), *nets)
 
 
 def _index(batch: Scenario, idx: np.ndarray) -> Scenario:
@@ -106,9 +145,10 @@ def fit(
     """Trains the start on ``data`` (a batch of scenarios, no ``meta``).
 
     Returns:
-      (variables ``{"params": ...}``, the curve: ``step``, ``train`` (the
-      minibatch loss per step), ``eval_step`` and ``validation`` (the held-out
-      scenarios' mean objective), ``seconds``).
+      (variables ``{"params": ...}``, each array (M, ...), and the curve:
+      ``step``, ``train`` (the minibatch's mean best objective per step),
+      ``eval_step`` and ``validation`` (the held-out scenarios' mean best
+      objective), ``seconds``).
     """
     cfg = planner_config(cfg)
     n = data.ego.shape[0]
@@ -122,8 +162,7 @@ def fit(
         )
     one = _index(data, np.arange(1))
     single = jax.tree.map(lambda x: x[0], one)
-    variables, _ = planner.init(single, cfg, jax.random.key(tc.seed))
-    variables = planner.neutral(variables, True)  # training starts from the neutral plan
+    variables = init_starts(single, cfg, tc)
 
     schedule = optax.cosine_decay_schedule(tc.learning_rate, tc.steps, alpha=0.1)
     tx = optax.chain(optax.clip_by_global_norm(cfg.optimiser.clip_norm), optax.adam(schedule))
@@ -131,7 +170,7 @@ def fit(
 
     @jax.jit
     def step(v, s, batch):
-        loss, grads = batch_loss_and_grad(v, batch, cfg)
+        loss, grads = batch_loss_and_grad(v, batch, cfg, tc.loss == "log", tc.share)
         updates, s = tx.update(grads, s, v)
         return optax.apply_updates(v, updates), s, loss
 
@@ -220,6 +259,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--batch", type=int, default=d.batch, help="scenarios per step")
     p.add_argument("--lr", type=float, default=d.learning_rate, help="peak learning rate")
     p.add_argument("--seed", type=int, default=d.seed, help="initialisation and batch order")
+    p.add_argument("--loss", choices=("log", "mean"), default=d.loss, help="the training loss")
+    p.add_argument("--starts", type=int, default=d.starts, help="networks (multiple choice)")
     p.add_argument("--out", default=str(start.SHIPPED), help="the weights file to write")
     p.add_argument(
         "--figure", default="benchmarks/figures/train_loss.png", help="the loss curve (PNG)"
@@ -242,6 +283,8 @@ def main(argv: list[str] | None = None) -> int:
         batch=args.batch,
         learning_rate=args.lr,
         seed=args.seed,
+        loss=args.loss,
+        starts=args.starts,
     )
     for path in (args.out, args.figure):
         why = atomic.unwritable(Path(path).parent)

@@ -73,6 +73,23 @@ def test_quick_json_matches_the_schema(quick):
     for r in report["start_seed_spread"].values():
         assert len(r["better_than_mfp"]) == 2 and r["spread"][0] >= 0
     assert "## Start-seed spread" in (tmp / "out" / "report.md").read_text()
+    # the paper's random start beside the default (the trained start)
+    for per in report["starts"]["densities"].values():
+        assert list(per) == ["default", "random start"]
+        assert all(0 <= r["feasible"] <= 3 for r in per.values())
+    assert report["config"]["planner"]["optimiser"]["start"] == "trained"
+    assert report["starts"]["random start"]["steps_median"] >= 1
+    assert "## The start" in (tmp / "out" / "report.md").read_text()
+
+
+def test_the_gap_to_the_reference_by_hand():
+    # plans 10, 5 (infeasible), 7; the reference found 8, 3, inf (none feasible)
+    u = np.array([10.0, 5.0, 7.0])
+    ok = np.array([True, False, True])
+    g = bench_plan.gap(u, ok, np.array([8.0, 3.0, np.inf]))
+    np.testing.assert_array_equal(g, [2.0, np.inf, 0.0])  # 10 - 8; infeasible; 7 is the best
+    s = bench_plan.gap_summary(g)
+    assert s["infeasible"] == 1 and s["median"] == 2.0 and s["max"] == np.inf
 
 
 def test_the_plans_are_split_into_calls_of_one_size():

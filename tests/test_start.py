@@ -20,7 +20,9 @@ def _batch(seeds):
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """Weights for SMALL's network from a short training run, and its curve."""
-    tc = train.TrainConfig(steps=40, batch=4, learning_rate=1e-2, validation=0.0, eval_every=10)
+    tc = train.TrainConfig(
+        steps=40, batch=4, learning_rate=1e-2, validation=0.0, eval_every=10, starts=2
+    )
     variables, curve = train.fit(_batch(range(8)), tc, SMALL)
     path = tmp_path_factory.mktemp("w") / "small.msgpack"
     start.save(path, variables, SMALL.model, {"steps": 40})
@@ -36,8 +38,10 @@ def test_the_shipped_weights_load_for_the_default_network():
         sc, stgjax.PlannerConfig(optimiser=stgjax.OptimiserConfig(start="random"))
     )
     assert jax.tree.structure(variables) == jax.tree.structure(shapes)
+    m = {w.shape[0] for w in jax.tree.leaves(variables)}
+    assert len(m) == 1  # M networks, stacked
     for w, p in zip(jax.tree.leaves(variables), jax.tree.leaves(shapes), strict=True):
-        assert w.shape == p.shape and np.all(np.isfinite(w))
+        assert w.shape[1:] == p.shape and np.all(np.isfinite(w))
     # trained on seeds that no benchmark or test uses
     assert not set(blob["info"]["train"]["seeds"]) & {0, 5, 7, 11, 21, 100, 200}
 
@@ -67,7 +71,8 @@ def test_weights_round_trip_and_serve_every_padding(trained):
     for pad in (20, 40):
         sc = traffic_scenario(1, max_actors=pad)
         shapes, _ = planner.init(sc, SMALL)
-        assert jax.tree.map(np.shape, shapes) == jax.tree.map(np.shape, loaded)
+        want = jax.tree.map(lambda x: (2, *np.shape(x)), shapes)
+        assert jax.tree.map(np.shape, loaded) == want
 
 
 def test_a_short_training_run_lowers_the_objective_from_the_neutral_plan(trained):
@@ -75,16 +80,17 @@ def test_a_short_training_run_lowers_the_objective_from_the_neutral_plan(trained
     batch = _batch(range(8))
     cfg = train.planner_config(SMALL)
     neutral, _ = planner.init(traffic_scenario(0), cfg, jax.random.key(0))
-    neutral = planner.neutral(neutral, True)
+    neutral = jax.tree.map(lambda x: x[None], planner.neutral(neutral, True))
     before = np.mean(np.asarray(train.batch_loss(neutral, batch, cfg)))
     after = np.mean(np.asarray(train.batch_loss(variables, batch, cfg)))
     assert after < before
     assert len(curve["train"]) == 40 and np.all(np.isfinite(curve["train"]))
 
 
-def test_the_trained_start_is_the_first_iterate(trained):
+def test_the_trained_start_is_the_best_trained_network(trained):
     # with a vanishing step size every iterate is the start: the plan is the
-    # rollout of the saved weights (objective.rollout, independent of the loop)
+    # rollout of the best saved network (feasible first, then the lower
+    # objective; objective.rollout and evaluate, independent of the loop)
     path, variables, _ = trained
     sc = traffic_scenario(3)
     opt = dataclasses.replace(
@@ -93,7 +99,13 @@ def test_the_trained_start_is_the_first_iterate(trained):
     cfg = SMALL.replace(optimiser=opt)
     p = stgjax.plan(sc, cfg)
     shifted, s0 = objective.shift(sc)
-    want = objective.rollout(jax.tree.map(jnp.asarray, variables), shifted, cfg).positions
+    outs = [
+        objective.rollout(jax.tree.map(lambda x, m=m: jnp.asarray(x[m]), variables), shifted, cfg)
+        for m in range(2)
+    ]
+    ok = [bool(stgjax.evaluate(o.positions, shifted, cfg).feasible) for o in outs]
+    rank = [(not f, float(o.loss)) for f, o in zip(ok, outs, strict=True)]
+    want = outs[int(np.argmin([r[0] * 1e9 + r[1] for r in rank]))].positions
     np.testing.assert_allclose(
         np.asarray(p.positions), np.asarray(want.at[:, 0].add(s0)), atol=1e-3
     )
