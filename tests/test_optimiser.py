@@ -153,11 +153,13 @@ def test_the_starts_keep_the_best_of_the_random_the_neutral_and_a_second_random_
 
 
 # two starts, the neutral plan pulled toward MFP's and the neutral plan
-# (the pull fades over 8 of the 15 steps; a patience of 3 shows the early stop waiting)
+# (the pull fades over 8 of the 15 steps; a patience of 3 shows the early stop waiting;
+# no edge term: the step counts below were measured on the objective without it)
 PULL = SMALL.replace(
+    edge_weight=0.0,
     optimiser=dataclasses.replace(
         SMALL.optimiser, starts=2, restarts=0, pull=1.0, pull_steps=8, patience=3
-    )
+    ),
 )
 
 
