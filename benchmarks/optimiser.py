@@ -125,7 +125,7 @@ def gap_cells(u, ok, ref) -> str:
     return f"{np.median(gap):.2f} / {np.percentile(gap, 90):.2f} / {np.max(gap):.1f}"
 
 
-def row(label: str, cfg, batches, mfp, draws, rounds: int = 1, ref=None) -> list[str]:
+def row(label: str, cfg, batches, mfp, draws, rounds: int = 1, ref=None, keep=None) -> list[str]:
     import stgjax
     from stgjax import objective, parallel, potentials, stats
 
@@ -174,6 +174,8 @@ def row(label: str, cfg, batches, mfp, draws, rounds: int = 1, ref=None) -> list
         )
         if ref is not None:
             gaps.append(gap_cells(u[0], ok[0], ref[d]))
+        if keep is not None:  # the first draw's U_total, for a spread across rows
+            keep.setdefault(d, []).append(u[0])
     return [
         label,
         f"{extra['feasible']}/{n}",
@@ -383,9 +385,15 @@ def main(argv: list[str] | None = None) -> int:
     header = HEADER + (GAP_HEADER if ref is not None else "")
     for name in args.study.split(","):
         print(f"### {name}\n\n{header}\n|{'---|' * (12 + (ref is not None))}")
+        kept: dict = {}
         for label, cfg in studies[name]:
-            cells = row(label, cfg, batches, mfp, draws, args.rounds, ref)
+            cells = row(label, cfg, batches, mfp, draws, args.rounds, ref, kept)
             print("| " + " | ".join(cells) + " |", flush=True)
+        if name == "weights" and len(files) > 1:  # one program, several trainings
+            print("\nU_total spread across the weights files, per scenario (median / max):")
+            for d, us in kept.items():
+                spread = np.ptp(np.stack(us[:: len(us) // len(files)]), axis=0)
+                print(f"- {d}: {np.median(spread):.2f} / {spread.max():.1f}")
         print()
     return 0
 
