@@ -121,3 +121,7 @@ def test_train_config_refuses_bad_fields():
         train.TrainConfig(validation=1.0)
     with pytest.raises(ValueError, match="OptimiserConfig.start"):
         stgjax.OptimiserConfig(start="mfp")
+    with pytest.raises(ValueError, match="edge_weight"):
+        stgjax.PlannerConfig(edge_weight=-1.0)
+    with pytest.raises(ValueError, match="TrainConfig.starts"):
+        train.TrainConfig(starts=0)
