@@ -167,8 +167,9 @@ class OptimiserConfig:
         package, ``start.SHIPPED``); its ``ModelConfig`` must be the
         planner's (``start.WeightsError`` otherwise).
       iters: K, the most Adam steps of an attempt inside the jitted plan.
-        The defaults (K = 10, patience 4, two starts: the trained start and
-        the neutral plan) refine the trained start; chosen on SUMO seed 303
+        The defaults (K = 10 with the patience of 10, so no early stop
+        within K; two starts: the trained start and the neutral plan) refine
+        the trained start in 20 steps per plan; chosen on SUMO seed 303
         (``benchmarks/RESULTS.md``, "The amortised start").
       learning_rate: Adam step size.
       clip_norm: global gradient-norm clip applied before Adam.
