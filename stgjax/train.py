@@ -1,10 +1,13 @@
 """python -m stgjax.train: trains the amortised start that ships with the package.
 
-One network is fitted, by Adam on minibatches, to the mean of the planner's
-own objective (``objective.rollout``'s loss: U_total plus the comfort, lane
-and edge terms; unsupervised, no labels) over SUMO driving-through-traffic
+M networks (4 by default) are fitted together, by Adam on minibatches, to
+the mean of log(the planner's own objective) (``objective.rollout``'s loss:
+U_total plus the comfort, lane and edge terms; unsupervised, no labels),
+each scenario's loss that of its best network (multiple choice, so that the
+networks learn different manoeuvres), over SUMO driving-through-traffic
 scenarios of seeds that no benchmark, test or tuning run uses (301, 302 and
-304-307 by default; 303 is the tuning seed of the online steps). The planner's online steps then start from these weights
+304-307 by default; 303 is the tuning seed of the online steps). The
+planner's online steps then start from these weights
 (``OptimiserConfig.start="trained"``, ``stgjax.start``).
 
 Seeded and on CPU: the same arguments give the same file. Writes the weights
