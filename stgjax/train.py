@@ -10,7 +10,7 @@ scenarios of seeds that no benchmark, test or tuning run uses (301, 302 and
 planner's online steps then start from these weights
 (``OptimiserConfig.start="trained"``, ``stgjax.start``).
 
-Seeded and on CPU: the same arguments give the same file. Writes the weights
+Seeded (the initialisation and the minibatch order) and on CPU. Writes the weights
 (``--out``, default the shipped file), and a loss-curve figure and the curve as
 JSON next to ``--figure``.
 
