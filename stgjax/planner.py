@@ -8,11 +8,14 @@ best feasible iterate.
 ``plan_scenario`` is that function traceable; ``parallel.plan_batch`` runs it
 over a batch and ``closed_loop.drive`` in receding horizon.
 
-"Online" means there is no training set: each scenario's weights start from
-the same initialisations (``_start``: the neutral plan, pulled toward MFP's
-plan or not, drawn from ``start_seed``, not from the caller's key, which
-draws only the restarts) and are fitted to that scenario's own rollout.
-Replanning warm-starts from the previous weights (``replanning``).
+"Online" means each scenario's plan is optimised for that scenario: the
+weights start from the trained start (``stgjax.start``: networks fitted
+offline to the same objective over many SUMO scenarios, the best of them on
+this scenario) and the neutral plan, or with ``start="random"`` from drawn
+weights as in the paper (``_start``; the starts' draws come from
+``start_seed``, not from the caller's key, which draws only the restarts),
+and are fitted to that scenario's own rollout. Replanning warm-starts from
+the previous weights (``replanning``).
 """
 
 from __future__ import annotations
