@@ -285,14 +285,15 @@ def plan_scenario(
 
     Optimises from ``starts`` initialisations, and while no iterate is
     feasible from more, up to ``1 + restarts`` in all, keeping the best plan
-    (feasible first, then the lower objective). Attempts 0 and 1 start from
-    the neutral plan (``neutral``: the middle of every window, lane- and
-    speed-keeping), attempt 0 pulled toward the best MFP candidate's plan for
-    its first ``pull_steps`` steps (``_pull_target``; with ``pull = 0``
-    attempt 0 is random weights instead), the others from random weights
-    (``_start``). The starts' weights are drawn from ``cfg.optimiser.
-    start_seed``, the restarts' from ``key`` (``_attempt_key``): a plan that
-    a start makes feasible does not depend on ``key``.
+    (feasible first, then the lower objective). Attempt 0 starts from the
+    best trained network (``_trained``; with ``start="random"`` from random
+    weights, or with ``pull > 0`` from the neutral plan pulled toward the
+    best MFP candidate's plan, ``_pull_target``), attempt 1 from the neutral
+    plan (``neutral``: the middle of every window, lane- and speed-keeping),
+    the others from random weights (``_start``). The starts' random weights
+    are drawn from ``cfg.optimiser.start_seed``, the restarts' from ``key``
+    (``_attempt_key``): a plan that a start makes feasible does not depend
+    on ``key``.
 
     With ``warm`` on, a warm attempt (``warm.iters`` steps from its weights)
     comes first, and the attempts from scratch follow only when its plan is
