@@ -43,7 +43,7 @@ def test_the_shipped_weights_load_for_the_default_network():
     for w, p in zip(jax.tree.leaves(variables), jax.tree.leaves(shapes), strict=True):
         assert w.shape[1:] == p.shape and np.all(np.isfinite(w))
     # trained on seeds that no benchmark or test uses
-    assert not set(blob["info"]["train"]["seeds"]) & {0, 5, 7, 11, 21, 100, 200}
+    assert not set(blob["info"]["train"]["seeds"]) & {0, 5, 7, 11, 21, 100, 200, 303}
 
 
 def test_weights_of_another_network_are_refused_by_name(trained):
