@@ -102,27 +102,26 @@ def plans(cfg, batches, key):
     return out
 
 
-def reference(batches, base, draws=(1, 2, 3, 4), iters: int = 150):
-    """{density: (n,)} the lowest feasible U_total (inf: none) of a reference
-    with about 10x the default's compute: K = ``iters`` steps with no early
-    stop from each of ``draws`` random starts (start seeds), one start each."""
-    opt = dataclasses.replace(
-        base.optimiser, start="random", pull=0.0, starts=1, iters=iters, patience=10**6
-    )
+def reference(batches, base):
+    """{density: (n,)} the lowest feasible U_total (inf: none) of the bench's
+    reference (``bench_plan.reference_config``: about 10x the default's
+    compute) from each of ``bench_plan.REFERENCE_DRAWS``."""
+    from stgjax import bench_plan
+
     best = {d: np.full(b.ego.shape[0], np.inf) for d, b in batches.items()}
-    for k in draws:
-        cfg = base.replace(optimiser=dataclasses.replace(opt, start_seed=k))
+    for k in bench_plan.REFERENCE_DRAWS:
+        cfg = bench_plan.reference_config(base, k)
         for d, (u, ok) in plans(cfg, batches, jax.random.key(k)).items():
             best[d] = np.minimum(best[d], np.where(ok, u, np.inf))
     return best
 
 
 def gap_cells(u, ok, ref) -> str:
-    """'median / p90 / max' of U_total minus the best of ``ref`` and the
-    plan itself (feasible only; an infeasible plan counts as inf)."""
-    best = np.minimum(ref, np.where(ok, u, np.inf))
-    gap = np.where(ok, u - best, np.inf)
-    return f"{np.median(gap):.2f} / {np.percentile(gap, 90):.2f} / {np.max(gap):.1f}"
+    """'median / p90 / max' of ``bench_plan.gap``."""
+    from stgjax import bench_plan
+
+    g = bench_plan.gap_summary(bench_plan.gap(u, ok, ref))
+    return f"{g['median']:.2f} / {g['p90']:.2f} / {g['max']:.1f}"
 
 
 def row(label: str, cfg, batches, mfp, draws, rounds: int = 1, ref=None, keep=None) -> list[str]:

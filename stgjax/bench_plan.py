@@ -232,17 +232,26 @@ def random_start(cfg):
     return cfg.replace(optimiser=dataclasses.replace(cfg.optimiser, start="random", pull=0.0))
 
 
+def reference_config(cfg, draw: int):
+    """The reference's planner for start seed ``draw``: one random start,
+    ``REFERENCE_ITERS`` steps with no early stop."""
+    ref = dataclasses.replace(
+        random_start(cfg).optimiser,
+        starts=1,
+        iters=REFERENCE_ITERS,
+        patience=10**6,
+        start_seed=draw,
+    )
+    return cfg.replace(optimiser=ref)
+
+
 def reference_u(all_sc, cfg, devices, clock: Clock) -> np.ndarray:
     """(n,) the lowest feasible U_total (inf: none) that a reference with about
     10x the default's compute finds: from each of ``REFERENCE_DRAWS`` random
     starts (start seeds), ``REFERENCE_ITERS`` steps with no early stop."""
-    ref = dataclasses.replace(
-        random_start(cfg).optimiser, starts=1, iters=REFERENCE_ITERS, patience=10**6
-    )
     best = np.full(all_sc.ego.shape[0], np.inf)
     for k in REFERENCE_DRAWS:
-        rcfg = cfg.replace(optimiser=dataclasses.replace(ref, start_seed=k))
-        plans, _, _ = plan_stg(all_sc, rcfg, jax.random.key(k), devices, clock)
+        plans, _, _ = plan_stg(all_sc, reference_config(cfg, k), jax.random.key(k), devices, clock)
         m = metrics_table(plans.positions, all_sc, cfg)
         best = np.minimum(best, np.where(m["feasible"], m["u_total"], np.inf))
     return best

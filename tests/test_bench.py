@@ -90,6 +90,12 @@ def test_the_gap_to_the_reference_by_hand():
     np.testing.assert_array_equal(g, [2.0, np.inf, 0.0])  # 10 - 8; infeasible; 7 is the best
     s = bench_plan.gap_summary(g)
     assert s["infeasible"] == 1 and s["median"] == 2.0 and s["max"] == np.inf
+    # the reference: one random start, no MFP, 150 steps with no early stop
+    import stgjax
+
+    o = bench_plan.reference_config(stgjax.PlannerConfig(), 3).optimiser
+    assert (o.start, o.pull, o.starts, o.iters, o.start_seed) == ("random", 0.0, 1, 150, 3)
+    assert o.patience > o.iters
 
 
 def test_the_plans_are_split_into_calls_of_one_size():
