@@ -76,12 +76,13 @@ def scenarios(seed: int, n: int):
 
 
 def mfp_scores(batches, cfg):
-    from stgjax import evaluate, potentials
-    from stgjax.baselines import frenet_plan_batch
+    from stgjax import evaluate
+    from stgjax.baselines import mfp_plan_batch
+    from stgjax.core import potentials
 
     out = {}
     for d, b in batches.items():
-        m = frenet_plan_batch(b, cfg)
+        m = mfp_plan_batch(b, cfg)
         ev = jax.vmap(evaluate, in_axes=(0, 0, None))(m.positions, b, cfg)
         u = jax.vmap(potentials.u_total, in_axes=(0, 0, None))(m.positions, b, cfg)
         out[d] = dict(u=np.asarray(u), ok=np.asarray(ev.feasible & m.found), ev=ev)
@@ -91,7 +92,7 @@ def mfp_scores(batches, cfg):
 def plans(cfg, batches, key):
     """{density: (u (n,), feasible (n,))} of ``cfg``'s plans with ``key``."""
     import stgjax
-    from stgjax import parallel, potentials
+    from stgjax.core import parallel, potentials
 
     out = {}
     for d, b in batches.items():
@@ -106,7 +107,7 @@ def reference(batches, base):
     """{density: (n,)} the lowest feasible U_total (inf: none) of the bench's
     reference (``bench_plan.reference_config``: about 10x the default's
     compute) from each of ``bench_plan.REFERENCE_DRAWS``."""
-    from stgjax import bench_plan
+    from stgjax.bench import plan as bench_plan
 
     best = {d: np.full(b.ego.shape[0], np.inf) for d, b in batches.items()}
     for k in bench_plan.REFERENCE_DRAWS:
@@ -118,7 +119,7 @@ def reference(batches, base):
 
 def gap_cells(u, ok, ref) -> str:
     """'median / p90 / max' of ``bench_plan.gap``."""
-    from stgjax import bench_plan
+    from stgjax.bench import plan as bench_plan
 
     g = bench_plan.gap_summary(bench_plan.gap(u, ok, ref))
     return f"{g['median']:.2f} / {g['p90']:.2f} / {g['max']:.1f}"
@@ -126,7 +127,8 @@ def gap_cells(u, ok, ref) -> str:
 
 def row(label: str, cfg, batches, mfp, draws, rounds: int = 1, ref=None, keep=None) -> list[str]:
     import stgjax
-    from stgjax import objective, parallel, potentials, stats
+    from stgjax.bench import stats
+    from stgjax.core import objective, parallel, potentials
 
     per = {d: dict(u=[], ok=[]) for d in batches}
     cells, wall, n = [], 0.0, 0
@@ -236,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--rounds {args.rounds}: give at least 1 timed call per batch")
     if args.seed == 0:
         print("note: seed 0 is the benchmark's seed; tune on another", file=sys.stderr)
-    from stgjax.config import MFPConfig
+    from stgjax.core.config import MFPConfig
 
     base = stgjax.PlannerConfig()
     files = (args.weights or "").split(",")

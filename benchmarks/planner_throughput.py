@@ -51,7 +51,7 @@ def synthetic(n: int, seed: int = 0, n_actors: int | None = None, max_actors: in
 
 
 def measure(cfg, batch, devices) -> dict:
-    from stgjax import parallel
+    from stgjax.core import parallel
 
     n = batch.ego.shape[0]
     n_dev = min(len(devices), n)

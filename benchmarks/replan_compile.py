@@ -54,7 +54,7 @@ def main(argv=None) -> None:
     jax.config.update("jax_enable_compilation_cache", False)
 
     import stgjax
-    from stgjax import checks, planner, replanning
+    from stgjax.core import checks, planner, replanning
 
     cfg, n = stgjax.PlannerConfig(), args.replan_iters
     sc = scene()

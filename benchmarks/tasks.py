@@ -21,7 +21,8 @@ import numpy as np
 import sumolib
 
 import stgjax
-from stgjax import frenet, metrics, viz
+from stgjax import viz
+from stgjax.core import frenet, metrics
 
 
 def run(name: str, task, cfg, execute: int, replan_iters: int, out: Path) -> dict:

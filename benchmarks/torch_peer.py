@@ -289,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
     import flax.traverse_util
 
     import stgjax
-    from stgjax import objective
+    from stgjax.core import objective
 
     cfg = stgjax.PlannerConfig()
     o = cfg.optimiser
@@ -358,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
               f"| {1e3 * t_jax:.1f} | {1e3 * t_eager:.1f} | {1e3 * t_comp:.1f} "
               f"| {1e3 * t_plan:.0f} | {1e3 * t_torch_plan:.0f} |", flush=True)  # fmt: skip
 
-    from stgjax import parallel
+    from stgjax.core import parallel
 
     many = jax.tree.map(lambda x: x[: args.batch], batch.replace(meta=()))
     fn, fargs, finish = parallel.prepare(many, cfg, jax.random.key(0), None, "map")

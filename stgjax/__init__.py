@@ -1,6 +1,6 @@
 """stgjax: a JAX-native online Spatial-Temporal Graph trajectory planner.
 
-Public API (re-exports only)::
+The public API (re-exports of ``stgjax.core`` and ``stgjax.worlds.replay``)::
 
     cfg = stgjax.PlannerConfig()
     plan = stgjax.plan(scenario, cfg, jax.random.key(0))
@@ -11,33 +11,29 @@ Public API (re-exports only)::
     ctrl = stgjax.Controller("STG")            # stgjax.closed_loop_config() by default
     template = stgjax.road(lane_centers=(-4.0, 0.0, 4.0), lane_width=4.0)
     state, command = ctrl.step(ctrl.init(0), stgjax.scene_at(template, ego, accel, sd, speed))
+
+Subpackages: ``core`` (the planner, no SUMO), ``baselines`` (MFP), ``worlds``
+(the closed loop's worlds: a recording's replay, SUMO, highway-env),
+``scenarios`` (SUMO traffic scenarios; the ``sumo`` extra) and ``bench``
+(``python -m stgjax.bench`` and the closed-loop benchmarks).
 """
 
-from stgjax import (
-    baselines,
-    builders,
-    closed_loop,
-    control,
-    frenet,
-    objective,
-    parallel,
-    planner,
-    potentials,
-    predict,
-    runs,
-    safety,
-    scenarios,
+from stgjax.core.builders import index, make_scenario, road, scene_at, stack
+from stgjax.core.config import (
+    ModelConfig,
+    OptimiserConfig,
+    PlannerConfig,
+    PotentialConfig,
+    Tolerance,
 )
-from stgjax.builders import index, make_scenario, road, scene_at, stack
-from stgjax.closed_loop import drive
-from stgjax.config import ModelConfig, OptimiserConfig, PlannerConfig, PotentialConfig, Tolerance
-from stgjax.control import Command, Controller, closed_loop_config
-from stgjax.metrics import evaluate
-from stgjax.objective import rollout
-from stgjax.parallel import plan_batch
-from stgjax.planner import init, plan
-from stgjax.replanning import plan_warm, replan
-from stgjax.types import DTT, FSPS, Limits, Metrics, Plan, Scenario, Task
+from stgjax.core.control import Command, Controller, closed_loop_config
+from stgjax.core.metrics import evaluate
+from stgjax.core.objective import rollout
+from stgjax.core.parallel import plan_batch
+from stgjax.core.planner import init, plan
+from stgjax.core.replanning import plan_warm, replan
+from stgjax.core.types import DTT, FSPS, Limits, Metrics, Plan, Scenario, Task
+from stgjax.worlds.replay import drive
 
 __all__ = [
     "Command",
@@ -54,31 +50,18 @@ __all__ = [
     "Scenario",
     "Task",
     "Tolerance",
-    "baselines",
-    "builders",
-    "closed_loop",
     "closed_loop_config",
-    "control",
     "drive",
     "evaluate",
-    "frenet",
     "index",
     "init",
     "make_scenario",
-    "objective",
-    "parallel",
     "plan",
     "plan_warm",
     "plan_batch",
-    "planner",
-    "potentials",
-    "predict",
     "replan",
     "road",
     "rollout",
-    "runs",
-    "safety",
-    "scenarios",
     "scene_at",
     "stack",
 ]

@@ -8,7 +8,7 @@ networks learn different manoeuvres), over SUMO driving-through-traffic
 scenarios of seeds that no benchmark, test or tuning run uses (301, 302 and
 304-307 by default; 303 is the tuning seed of the online steps). The
 planner's online steps then start from these weights
-(``OptimiserConfig.start="trained"``, ``stgjax.start``).
+(``OptimiserConfig.start="trained"``, ``stgjax.core.start``).
 
 Seeded (the initialisation and the minibatch order) and on CPU. Writes the weights
 (``--out``, default the shipped file), and a loss-curve figure and the curve as
@@ -31,9 +31,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from stgjax import atomic, objective, planner, start
-from stgjax.config import PlannerConfig
-from stgjax.types import Scenario
+from stgjax.core import atomic, objective, planner, start
+from stgjax.core.config import PlannerConfig
+from stgjax.core.types import Scenario
 
 DENSITIES = ("low", "medium", "high")
 

@@ -15,8 +15,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Polygon
 
-from stgjax import atomic, frenet
-from stgjax.types import Scenario
+from stgjax.core import atomic, frenet
+from stgjax.core.types import Scenario
 
 COLORS = {"STG": "tab:blue", "MFP": "tab:orange", "SL2015": "tab:green"}
 LATERAL_STRETCH = 3.0  # a 200 m stretch of a 10 m road is unreadable at true scale
@@ -233,7 +233,7 @@ def animate_run(result: dict, scenario: Scenario, path: str | Path, every: int =
     from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.patches import Rectangle
 
-    from stgjax import safety
+    from stgjax.core import safety
 
     traj = result["trajectory"]
     as_float = lambda x: np.asarray(x, dtype=float)  # noqa: E731  (None -> nan)

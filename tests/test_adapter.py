@@ -9,7 +9,8 @@ import pytest
 from conftest import DT, T
 
 import stgjax
-from stgjax import control, predict
+from stgjax.core import control, failsafe, predict
+from stgjax.worlds import scores
 
 LANES = (-4.0, 0.0, 4.0)
 
@@ -79,10 +80,10 @@ def test_a_fast_lane_change_two_lanes_over_is_no_lead_of_the_fail_safe():
     args = ([0.0, 0.0, 30.0, 0.0], [0.0, 0.0], [[5.5, 8.0]], [30.0], [0.0], [[5.0, 2.0]])
     scene = stgjax.scene_at(template, *args, lateral_speed=[-4.0])
     assert float(jnp.min(scene.actors[:, 0, 1])) == pytest.approx(4.0, abs=1e-4)
-    assert not bool(control.critical(scene))
+    assert not bool(failsafe.critical(scene))
     # the same car in the next lane (d = 4) changing into the ego's is its lead
     near = stgjax.scene_at(template, *args[:2], [[5.5, 4.0]], *args[3:], lateral_speed=[-4.0])
-    assert bool(control.critical(near))
+    assert bool(failsafe.critical(near))
 
 
 def test_the_controller_rebases_its_plan_when_the_scenes_frame_moves():
@@ -110,9 +111,9 @@ def test_one_closed_loop_setup_is_the_default():
     assert cfg.safety_margin == control.CLOSED_LOOP_MARGIN == 1.0
     assert cfg.heading_max == stgjax.PlannerConfig().heading_max == 0.15
     assert control.Controller().cfg == cfg
-    from stgjax import cosim_bench
+    from stgjax.bench import cli
 
-    assert cosim_bench.loop_config(cosim_bench.CLOSED_LOOP_MARGIN, 0.15) == cfg
+    assert cli.loop_config(cli.CLOSED_LOOP_MARGIN, 0.15) == cfg
     # scene_at predicts as the closed loop does: the acceleration and the lateral
     # speed held for 2 s (here a car braking at 2 m/s^2 stops holding at 2 s)
     template = stgjax.road(LANES, 4.0)
@@ -139,9 +140,10 @@ def test_warmup_compiles_what_a_step_runs():
 
 
 def test_the_names_an_adapter_needs_are_exported():
-    for name in ("Controller", "Command", "closed_loop_config", "road", "scene_at", "predict",
-                 "safety", "builders"):  # fmt: skip
+    for name in ("Controller", "Command", "closed_loop_config", "road", "scene_at"):
         assert name in stgjax.__all__ and hasattr(stgjax, name), name
+    for name in ("predict", "safety", "builders", "failsafe"):
+        assert name in stgjax.core.__all__, name
 
 
 def test_any_worlds_trace_is_scored_by_hand():
@@ -150,11 +152,11 @@ def test_any_worlds_trace_is_scored_by_hand():
     t = np.arange(21) * DT
     ego = np.stack([20.0 * t, 0 * t], 1)
     car = np.stack([30.0 + 15.0 * t, 0 * t], 1)[:, None]
-    run = stgjax.runs.from_arrays(ego, car, np.full((21, 1), 15.0), [(5.0, 2.0)], dt=DT)
+    run = scores.from_arrays(ego, car, np.full((21, 1), 15.0), [(5.0, 2.0)], dt=DT)
     road = stgjax.road(LANES, 4.0, ego_size=(5.0, 2.0))
-    scores = stgjax.runs.score(run, road)
-    assert scores["ttc_min"] == pytest.approx(3.0, rel=1e-5)
-    assert scores["progress"] == pytest.approx(40.0)
-    assert not scores["collision"] and scores["lane_offset"] == 0.0
+    s = scores.score(run, road)
+    assert s["ttc_min"] == pytest.approx(3.0, rel=1e-5)
+    assert s["progress"] == pytest.approx(40.0)
+    assert not s["collision"] and s["lane_offset"] == 0.0
     with pytest.raises(ValueError, match="actor_speed"):
-        stgjax.runs.from_arrays(ego, car, np.full((20, 1), 15.0), [(5.0, 2.0)], dt=DT)
+        scores.from_arrays(ego, car, np.full((20, 1), 15.0), [(5.0, 2.0)], dt=DT)

@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stgjax import behavior
-from stgjax.types import DTT, FSPS, Limits
+from stgjax.core import behavior
+from stgjax.core.types import DTT, FSPS, Limits
 
 LIM = Limits.create(v_max=25.0, v_min=5.0, v_rec=15.0, a_max_long=2.0, a_max_lat=1.0, s_safe=10.0)
 FAR = 100.0

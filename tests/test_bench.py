@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stgjax import bench, bench_plan
+from stgjax.bench import plan as bench_plan
+from stgjax.bench import table as bench
 
 
 @pytest.fixture(scope="module")
@@ -202,10 +203,10 @@ def test_closed_loop_workers_end_when_the_bench_is_killed(tmp_path):
     script = tmp_path / "parent.py"
     script.write_text(
         "import concurrent.futures as cf, multiprocessing, os, time\n"
-        "from stgjax import cosim_bench\n"
+        "from stgjax.bench import jobs\n"
         "if __name__ == '__main__':\n"
         "    ctx = multiprocessing.get_context('spawn')\n"
-        "    init = cosim_bench._init_worker\n"
+        "    init = jobs.init_worker\n"
         "    pool = cf.ProcessPoolExecutor(1, mp_context=ctx, initializer=init)\n"
         "    print(pool.submit(os.getpid).result(), flush=True)\n"
         "    time.sleep(60)\n"

@@ -1,4 +1,4 @@
-"""The receding-horizon controller (``stgjax.control``): the fail-safe checked at
+"""The receding-horizon controller (``stgjax.core.control``): the fail-safe checked at
 every step, its state a pytree, and the scene builder for live worlds."""
 
 import dataclasses
@@ -9,7 +9,8 @@ import pytest
 from conftest import SMALL, T
 
 import stgjax
-from stgjax import builders, control, predict, runs
+from stgjax.core import builders, control, failsafe, predict
+from stgjax.worlds import base
 
 DT, N = 0.1, SMALL.horizon
 LENGTH = 4.5  # make_scenario's default car length [m]
@@ -195,23 +196,23 @@ def test_the_lateral_speed_is_the_change_of_d_over_the_window():
         n = len(ids)
         sd = np.stack([np.full(n, 10.0 * k), d], -1)
         z = np.zeros(n)
-        return runs.Observation(np.zeros(2), 0.0, ids, sd, z, z, np.tile([4.5, 1.8], (n, 1)))
+        return base.Observation(np.zeros(2), 0.0, ids, sd, z, z, np.tile([4.5, 1.8], (n, 1)))
 
-    w = runs.ACCEL_WINDOW
+    w = base.ACCEL_WINDOW
     # "a" moves 0.08 m a step toward d = 0 (0.8 m/s); "b" appears at the last step
     seen = [obs(k, ["a"], np.array([-3.2 + 0.08 * k])) for k in range(w + 1)]
     now = obs(w + 1, ["a", "b"], np.array([-3.2 + 0.08 * (w + 1), 3.2]))
     seen.append(now)
-    np.testing.assert_allclose(runs.measured_lateral(seen, now, 0.1), [0.8, 0.0], atol=1e-9)
+    np.testing.assert_allclose(base.measured_lateral(seen, now, 0.1), [0.8, 0.0], atol=1e-9)
     # too short a history: no lateral speed yet
-    np.testing.assert_array_equal(runs.measured_lateral(seen[:w], seen[w - 1], 0.1), [0.0])
+    np.testing.assert_array_equal(base.measured_lateral(seen[:w], seen[w - 1], 0.1), [0.0])
 
 
 def test_a_car_moving_into_the_lane_is_a_lead_within_the_horizon():
     """A car one lane over (3.2 m), 10 m ahead, moving toward the ego at 1 m/s.
     By hand: it is a lead once |dd| < (1.8 + 1.8) / 2 + 0.6 = 2.4 m, after
     0.8 s: from step 9 on (at step 8, |dd| = 2.4 exactly, it is not)."""
-    from stgjax import behavior, metrics
+    from stgjax.core import behavior, metrics
 
     template = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0])
     sd, size = np.array([[14.5, -3.2]]), np.array([[4.5, 1.8]])
@@ -265,7 +266,7 @@ def test_a_car_predicted_to_move_into_the_lane_is_the_fail_safes_lead():
         )
 
     want = 400.0 / (2 * (20.0 - 3.515625 + 225.0 / 16))
-    assert bool(control.critical(scene(2.0)))
-    np.testing.assert_allclose(float(control.fail_safe_decel(scene(2.0))), want, rtol=1e-5)
-    assert not bool(control.critical(scene(0.0)))
-    np.testing.assert_allclose(float(control.fail_safe_decel(scene(0.0))), 3.0, rtol=1e-6)
+    assert bool(failsafe.critical(scene(2.0)))
+    np.testing.assert_allclose(float(failsafe.fail_safe_decel(scene(2.0))), want, rtol=1e-5)
+    assert not bool(failsafe.critical(scene(0.0)))
+    np.testing.assert_allclose(float(failsafe.fail_safe_decel(scene(0.0))), 3.0, rtol=1e-6)

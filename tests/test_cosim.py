@@ -7,8 +7,9 @@ import pytest
 from conftest import SMALL
 
 import stgjax
-from stgjax import cosim, runs
 from stgjax.scenarios import networks
+from stgjax.worlds import base, scores
+from stgjax.worlds import sumo_drive as cosim
 
 SHORT = cosim.CosimConfig(duration=2.0, execute=10, replan_iters=2)
 # one GAT layer: the loop, not the network, is under test here (compiles faster)
@@ -109,7 +110,7 @@ def test_scores_by_hand():
     pos = np.stack([10.0 * t, np.zeros(11)], -1)
     lead = np.stack([15.05 + 5.0 * t, np.zeros(11)], -1)
     side = np.stack([10.0 * t, np.full(11, 3.2)], -1)
-    r = runs.Run(
+    r = base.Run(
         planner="hand", positions=pos, commanded=pos, actors=np.stack([lead, side], 1),
         actor_ids=("lead", "side"), actor_size=np.array([[4.5, 1.8], [4.5, 1.8]]),
         actor_speed=np.stack([np.full(11, 5.0), np.full(11, 10.0)], 1),
@@ -120,7 +121,7 @@ def test_scores_by_hand():
         ego_speed=np.full(11, 10.0), events=(), dt=0.1, ended="duration",
     )  # fmt: skip
     scenario = stgjax.make_scenario([0.0, 0.0, 10.0, 0.0])  # lanes at -3.2, 0, 3.2
-    m = runs.score(r, scenario, rule="paper")
+    m = scores.score(r, scenario, rule="paper")
     assert m["progress"] == pytest.approx(10.0)
     assert not m["collision"] and m["lane_changes"] == 0 and m["lane_offset"] == 0.0
     # the gap closes by 5 m/s from 10.55 m: TTC = 2.11 - t, 1.11 s at k = 10
@@ -135,7 +136,7 @@ def test_scores_by_hand():
     # the RSS distance of a follower at 10 m/s behind a lead at 5 m/s (rho 0.5 s,
     # a_acc 3, both brakes 8 m/s^2, s_stop 3 m): 3 + 5 + 0.375 + 11.5^2 / 16
     # - 5^2 / 16 = 15.078 m, more than the 10.55 m gap: inside at all 11 steps
-    assert runs.score(r, scenario)["time_in_safety_gap"] == pytest.approx(1.1)
+    assert scores.score(r, scenario)["time_in_safety_gap"] == pytest.approx(1.1)
 
 
 @pytest.mark.slow
@@ -161,7 +162,7 @@ def test_a_scripted_event_makes_a_real_sumo_lead_brake(batch):
     found = [(g, i) for i in range(25) if (g := _lead_of_ego(stgjax.index(batch, i)))]
     gap, i = min(found)
     scenario = stgjax.index(batch, i)
-    event = cosim.Event(time=0.5, kind="brake", decel=8.0)
+    event = base.Event(time=0.5, kind="brake", decel=8.0)
     r = cosim.run(scenario, "SL2015", CFG, cosim.CosimConfig(duration=2.0), events=(event,))
     (rec,) = r.events
     assert rec["actor"] is not None and rec["step"] == 5

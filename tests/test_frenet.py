@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stgjax import frenet
+from stgjax.core import frenet
 
 to_frenet = jax.jit(frenet.to_frenet)
 to_cartesian = jax.jit(frenet.to_cartesian)

@@ -13,8 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import stgjax
-from stgjax import behavior, graph, metrics, model, objective, planner
-from stgjax.model import STGNet
+from stgjax.core import behavior, graph, metrics, model, objective, planner
+from stgjax.core.model import STGNet
 
 LIM = stgjax.Limits.create(v_max=22.0, v_min=5.0, a_max_long=3.0, a_max_lat=1.5, s_safe=10.0)
 

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from conftest import SMALL
 
-from stgjax import control, frenet, highway, runs
+from stgjax.core import control, frenet
+from stgjax.worlds import base, highway, scores
 
 DT = 0.1
 GAP = 50.0  # [m], about IDM's desired gap at 25 m/s (5 + 5 m + 25 m/s x 1.5 s)
@@ -52,7 +53,7 @@ def _with_follower(decel):
     start = world.observed_ego()
     controller = control.Controller(_speed_profile(decel), SMALL, execute=5)
     control.run(world, controller, start, np.zeros(2), 40)
-    return runs.pack(controller.name, DT, world, None), world._label(follower)
+    return base.pack(controller.name, DT, world, None), world._label(follower)
 
 
 @pytest.mark.slow
@@ -76,7 +77,7 @@ def test_mfp_and_the_simulators_own_driver_are_scored_alike():
     idm, _ = highway.run("medium", 1, "IDM", SMALL, duration=3.0)
     for r in (mfp, idm):
         assert r.positions.shape == (31, 2) and r.ended == "duration"
-        m = runs.score(r, sc)
+        m = scores.score(r, sc)
         assert m["driven_s"] == pytest.approx(3.0) and m["progress"] > 30.0
         assert not m["collision"] and not m["collision_sim"]
     # a decision at least every 5 steps (more where a step is critical: here the
@@ -100,7 +101,7 @@ def test_bad_arguments_are_named():
 
 
 def test_bench_arguments_are_named(capsys):
-    from stgjax import highway_bench
+    from stgjax.bench import highway as highway_bench
 
     for argv, words in (
         (["--densities", "rush"], "--densities"),
@@ -117,9 +118,8 @@ def test_bench_arguments_are_named(capsys):
 def test_a_stress_event_makes_highway_envs_lead_brake():
     # highway-env's own driver keeps the ego (no planner to compile); 5 s in the
     # ego's lead brakes at 8 m/s^2 to a stop
-    from stgjax import cosim
 
-    event = cosim.Event(time=5.0, kind="brake", decel=8.0, speed=0.0)
+    event = base.Event(time=5.0, kind="brake", decel=8.0, speed=0.0)
     r, road = highway.run("medium", 0, "IDM", SMALL, duration=7.0, events=(event,))
     (rec,) = r.events
     assert rec["actor"] is not None and rec["step"] == 50

@@ -13,7 +13,7 @@ import pytest
 from conftest import DT, SMALL, T, constant_speed_actors, traffic_scenario
 
 import stgjax
-from stgjax import control, graph, metrics, types
+from stgjax.core import control, failsafe, graph, metrics, types
 
 
 def test_step_intervals_by_hand():
@@ -58,7 +58,7 @@ def test_from_an_instantaneous_speed_every_plans_first_step_is_within_the_limits
     scenes = [traffic_scenario(seed) for seed in range(24)]
     batch = stgjax.stack(scenes)
     plans = stgjax.plan_batch(batch, SMALL, jax.random.key(0))
-    mfp = stgjax.baselines.frenet_plan_batch(batch, SMALL)
+    mfp = stgjax.baselines.mfp_plan_batch(batch, SMALL)
     lim = scenes[0].limits
     bound = np.array([2 * float(lim.a_max_long), 2 * float(lim.a_max_lat)]) + 0.05
     for i, sc in enumerate(scenes):
@@ -75,9 +75,9 @@ def test_the_fail_safe_never_brakes_harder_than_its_rate(instantaneous):
     sd = np.array([[10.5, 0.0]])
     template = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], instantaneous=instantaneous)
     scene = stgjax.scene_at(template, [0.0, 0.0, 20.0, 0.0], [0.0, 0.0], sd, [10.0])
-    a = float(control.fail_safe_decel(scene))
+    a = float(failsafe.fail_safe_decel(scene))
     assert a == pytest.approx(8.0)
-    pos = np.asarray(control.fail_safe(scene, 50, DT), np.float64)
+    pos = np.asarray(failsafe.fail_safe(scene, 50, DT), np.float64)
     v = np.diff(pos[:, 0]) / DT
     if instantaneous:  # the step means of v_0 - a t: v_0 - a (k - 1/2) dt
         assert _physical_first_accel(pos, scene)[0] == pytest.approx(-8.0, abs=1e-2)

@@ -6,7 +6,7 @@ import numpy as np
 from conftest import T, constant_speed_actors
 
 import stgjax
-from stgjax import metrics
+from stgjax.core import metrics
 
 CFG = stgjax.PlannerConfig()
 evaluate = jax.jit(stgjax.evaluate, static_argnums=2)

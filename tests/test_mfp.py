@@ -7,7 +7,7 @@ import pytest
 from conftest import SMALL, T, constant_speed_actors, traffic_scenario
 
 import stgjax
-from stgjax.baselines import frenet as mfp
+from stgjax.baselines import mfp
 
 CFG = stgjax.PlannerConfig()
 
@@ -27,7 +27,7 @@ def test_polynomials_meet_their_boundary_conditions(t_end):
 
 def test_empty_road_keeps_lane_and_reaches_the_target_speed():
     sc = stgjax.make_scenario([0.0, 0.0, 15.0, 0.0])
-    plan = mfp.frenet_plan(sc, CFG)
+    plan = mfp.mfp_plan(sc, CFG)
     assert bool(plan.found)
     np.testing.assert_allclose(plan.positions[:, 1], 0.0, atol=1e-4)  # lane kept
     np.testing.assert_allclose(plan.velocities[-1, 0], float(sc.limits.v_max), rtol=1e-3)
@@ -36,7 +36,7 @@ def test_empty_road_keeps_lane_and_reaches_the_target_speed():
 def test_road_blocked_at_close_range_finds_nothing():
     actors, speed = constant_speed_actors([9.0, 9.0, 9.0], [-3.2, 0.0, 3.2], [0.0, 0.0, 0.0])
     sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], actors, speed)
-    plan = mfp.frenet_plan(sc, CFG)
+    plan = mfp.mfp_plan(sc, CFG)
     assert not bool(plan.found) and int(plan.n_feasible) == 0
     assert int(plan.n_candidates) == 3 * 3 * 8 * 4
 
@@ -44,9 +44,9 @@ def test_road_blocked_at_close_range_finds_nothing():
 def test_found_plans_are_feasible_and_vmap_equals_loop():
     scenarios = [traffic_scenario(s) for s in range(30, 36)]
     batch = stgjax.stack(scenarios)
-    plans = mfp.frenet_plan_batch(batch, CFG)
+    plans = mfp.mfp_plan_batch(batch, CFG)
     for i, sc in enumerate(scenarios):
-        one = mfp.frenet_plan(sc, CFG)
+        one = mfp.mfp_plan(sc, CFG)
         np.testing.assert_allclose(plans.positions[i], one.positions, rtol=1e-6)
         assert bool(plans.found[i]) == bool(one.found)
         m = stgjax.evaluate(one.positions, sc, CFG)
@@ -56,7 +56,7 @@ def test_found_plans_are_feasible_and_vmap_equals_loop():
 
 def test_jit_equals_eager():
     sc = traffic_scenario(40)
-    jitted = mfp.frenet_plan(sc, SMALL)
+    jitted = mfp.mfp_plan(sc, SMALL)
     with jax.disable_jit():
         eager = mfp.best_candidate(sc, SMALL)
     np.testing.assert_allclose(jitted.positions, eager.positions, rtol=1e-5, atol=1e-4)
@@ -144,5 +144,5 @@ def test_agrees_with_an_independent_numpy_implementation(seed):
         lon = np_sample(np_poly(s0, v0, a0, t_end, v_t=v_t), t_end, T, True)
         ref = np.stack([lon, lat], 1)
         np.testing.assert_allclose(positions[i], ref, atol=2e-3)
-        jax_cost = float(stgjax.potentials.u_total(positions[i], sc, CFG))
+        jax_cost = float(stgjax.core.potentials.u_total(positions[i], sc, CFG))
         np.testing.assert_allclose(jax_cost, np_cost(ref, sc), rtol=2e-3)

@@ -13,9 +13,9 @@ import pytest
 from conftest import SMALL, T, constant_speed_actors, traffic_scenario
 
 import stgjax
-from stgjax import behavior, metrics, objective, planner
-from stgjax.model import STGNet
-from stgjax.types import DTT, Limits
+from stgjax.core import behavior, metrics, objective, planner
+from stgjax.core.model import STGNet
+from stgjax.core.types import DTT, Limits
 
 
 def _net_grad_norm(cfg, scale):
@@ -62,7 +62,7 @@ def test_normalised_logits_bound_the_softmax_but_reach_the_window_ends():
     }
     v_s = jnp.arange(5.0)  # node j at j metres
     v_d = jnp.zeros(5)
-    g = stgjax.graph.build_graph(sc.ego, sc.actors[1], sc.actor_valid[1], v_s, v_d, 0.1)
+    g = stgjax.core.graph.build_graph(sc.ego, sc.actors[1], sc.actor_valid[1], v_s, v_d, 0.1)
     y, _ = net.apply(forced, g, v_s, v_d)
     w0 = np.exp(6.0) / (np.exp(6.0) + 4 * np.exp(-1.5))
     want = (1 - w0) / 4 * (1 + 2 + 3 + 4)  # the other nodes share the rest
@@ -172,12 +172,12 @@ def _attempt(r, sc, cfg, key, pulled):
 
 
 def test_the_pull_takes_the_first_start_toward_the_best_mfp_candidate():
-    from stgjax.baselines import frenet
+    from stgjax.baselines import mfp
 
     sc = SCENARIOS[2]
     key = jax.random.key(3)
     shifted, s0 = objective.shift(sc)
-    target = frenet.best_candidate(shifted, PULL).positions.at[:, 0].add(s0)
+    target = mfp.best_candidate(shifted, PULL).positions.at[:, 0].add(s0)
     weight, got_target = planner._pull_target(jnp.int32(0), sc, PULL)
     assert float(weight) == 1.0
     np.testing.assert_allclose(got_target[:, 0] + s0, target[:, 0], atol=1e-4)
@@ -281,7 +281,7 @@ def test_objective_is_u_total_plus_the_comfort_term():
     out = objective.rollout(params, shifted, cfg)
     # independent: the jerk of the positions by backward differences (metrics)
     _, _, jerk = metrics.kinematics(out.positions, shifted, cfg.dt)
-    u_total = stgjax.potentials.u_total(out.positions, shifted, cfg)
+    u_total = stgjax.core.potentials.u_total(out.positions, shifted, cfg)
     np.testing.assert_allclose(out.u_total, u_total, rtol=1e-4)
     comfort = 0.01 * np.sum(np.asarray(jerk[1:]) ** 2)
     lane = _lane_terms(out.positions[1:, 1], sc, cfg)
@@ -423,7 +423,7 @@ def test_gap_speed_yields_to_a_faster_rear_and_the_window_is_continuous():
     c = behavior.routine1(10.5, 5.0, 12.0, 15.0, LIM, jnp.int32(DTT), rule="paper")
     np.testing.assert_allclose(float(c.v_gap), 12 + np.sqrt(2.0), rtol=1e-6)
     windows = [
-        [float(x) for x in stgjax.graph.longitudinal_window(v, c, jnp.int32(DTT), 0.1)]
+        [float(x) for x in stgjax.core.graph.longitudinal_window(v, c, jnp.int32(DTT), 0.1)]
         for v in (float(c.v_gap) - 1e-3, float(c.v_gap) + 1e-3)
     ]
     np.testing.assert_allclose(windows[0], windows[1], atol=2e-3)

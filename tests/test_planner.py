@@ -10,7 +10,7 @@ import pytest
 from conftest import SMALL, constant_speed_actors, traffic_scenario
 
 import stgjax
-from stgjax import behavior, graph, metrics, objective, planner
+from stgjax.core import behavior, graph, metrics, objective, planner
 
 
 def assert_plans_close(a, b, atol=1e-4, loss_rtol=1e-4):
@@ -208,7 +208,7 @@ def test_warm_replan_continues_from_the_weights():
 
 
 def test_plan_warm_is_replan_then_plan_in_one_compiled_program():
-    from stgjax import replanning
+    from stgjax.core import replanning
 
     key = jax.random.key(1)
     sc = traffic_scenario(1)
@@ -236,7 +236,7 @@ def test_plan_warm_is_replan_then_plan_in_one_compiled_program():
     with pytest.raises(ValueError, match="iters=0 must be an int in 1..15"):
         stgjax.plan_warm(sc, SMALL, key, ref.params, ref.opt_state, iters=0)
     with pytest.raises(ValueError, match="replan_iters=16 exceeds cfg.optimiser.iters=15"):
-        stgjax.control.Controller("STG", SMALL, replan_iters=16)
+        stgjax.core.control.Controller("STG", SMALL, replan_iters=16)
 
 
 def test_drive_replans_along_a_longer_recording():

@@ -7,7 +7,7 @@ import numpy as np
 from conftest import constant_speed_actors
 
 import stgjax
-from stgjax import potentials as P
+from stgjax.core import potentials as P
 
 PC = stgjax.PotentialConfig()  # b1 = 100, b2 = b3 = b4 = eps1 = 1, c1 = 1, c2 = 2, eps2 = 1
 

@@ -10,8 +10,8 @@ import pytest
 from conftest import SMALL, T, constant_speed_actors
 
 import stgjax
-from stgjax import behavior, control, metrics, predict, safety
-from stgjax.types import DTT, Limits
+from stgjax.core import behavior, failsafe, metrics, predict, safety
+from stgjax.core.types import DTT, Limits
 
 LIM = Limits.create(s_stop=2.5)  # rho 0.5 s, a_acc 3, a_brake = a_brake_lead = 8 m/s^2
 
@@ -167,8 +167,8 @@ def test_the_fail_safe_brakes_in_lane_when_no_plan_is_feasible():
     sc = stgjax.make_scenario([0.0, 0.3, 20.0, 0.0], actors, speed, instantaneous=False)
     p = stgjax.plan(sc, SMALL)
     assert not bool(p.feasible)
-    pos, failsafe = control.safeguard(p.positions, p.feasible, sc, SMALL)
-    assert bool(failsafe)
+    pos, braked = failsafe.safeguard(p.positions, p.feasible, sc, SMALL)
+    assert bool(braked)
     # stopping within 5 m less a standing ego's safe distance needs > 8 m/s^2: the
     # emergency 8 m/s^2, step speeds v_k = 20 - 0.8 k to a stop at k = 25, and
     # s_k = 0.1 sum_{i<=k} v_i = 2 k - 0.04 k (k + 1): 24 m on at the stop
@@ -178,21 +178,21 @@ def test_the_fail_safe_brakes_in_lane_when_no_plan_is_feasible():
     speeds = np.diff(np.asarray(pos[:, 0])) / 0.1
     np.testing.assert_allclose(speeds[:3], [19.2, 18.4, 17.6], atol=1e-3)
     np.testing.assert_allclose(np.asarray(pos[:, 1]), 0.3, atol=1e-6)  # in lane
-    assert bool(control.critical(sc))
+    assert bool(failsafe.critical(sc))
 
 
 def test_the_fail_safe_passes_a_feasible_plan_through():
     sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0])
     p = stgjax.plan(sc, SMALL)
-    pos, failsafe = control.safeguard(p.positions, p.feasible, sc, SMALL)
-    assert bool(p.feasible) and not bool(failsafe)
+    pos, braked = failsafe.safeguard(p.positions, p.feasible, sc, SMALL)
+    assert bool(p.feasible) and not bool(braked)
     np.testing.assert_array_equal(np.asarray(pos), np.asarray(p.positions))
     # a NaN plan is never executed
     nan = jnp.full_like(p.positions, jnp.nan)
-    pos, failsafe = control.safeguard(nan, jnp.bool_(True), sc, SMALL)
-    assert bool(failsafe) and np.all(np.isfinite(np.asarray(pos)))
+    pos, braked = failsafe.safeguard(nan, jnp.bool_(True), sc, SMALL)
+    assert bool(braked) and np.all(np.isfinite(np.asarray(pos)))
     # without a lead the fail-safe brakes at the comfort 3 m/s^2
-    np.testing.assert_allclose(float(control.fail_safe_decel(sc)), 3.0)
+    np.testing.assert_allclose(float(failsafe.fail_safe_decel(sc)), 3.0)
 
 
 def test_a_lane_change_into_a_leads_safe_distance_is_infeasible():
@@ -270,7 +270,7 @@ def test_feasibility_keeps_either_sides_limits_at_the_edge_of_a_safe_distance():
     # Routine 1's window jumps where a gap crosses the safe distance (inside, the
     # lead's speed caps it): an ego 2.5 cm inside, within tolerance.gap = 5 cm,
     # may brake at the outside's comfort rate, which the inside's window forbids
-    from stgjax import graph
+    from stgjax.core import graph
 
     cfg = stgjax.PlannerConfig()
     lim = Limits.create()
@@ -327,16 +327,16 @@ def test_critical_once_stopping_needs_more_than_the_planners_braking():
     actors, speed = constant_speed_actors([20.1 + 4.5], [0.0], [5.73])
     sc = stgjax.make_scenario([0.0, 0.0, 16.0, 0.0], actors, speed)
     want = 16.0**2 / (2 * (20.1 - 3.515625 + 5.73**2 / 16))
-    np.testing.assert_allclose(float(control.stopping_decel(sc)), want, rtol=1e-5)
-    np.testing.assert_allclose(float(control.fail_safe_decel(sc)), want, rtol=1e-5)
-    assert bool(control.critical(sc))
+    np.testing.assert_allclose(float(failsafe.stopping_decel(sc)), want, rtol=1e-5)
+    np.testing.assert_allclose(float(failsafe.fail_safe_decel(sc)), want, rtol=1e-5)
+    assert bool(failsafe.critical(sc))
     # 5 m farther back stopping needs 16^2 / (2 * 23.64) = 5.42 m/s^2: the planner's
     far = sc.replace(actors=sc.actors.at[..., 0].add(5.0))
-    assert not bool(control.critical(far))
+    assert not bool(failsafe.critical(far))
 
 
 def test_the_heading_bound_by_hand():
-    from stgjax import graph
+    from stgjax.core import graph
 
     # tan(atan(0.1)) = 0.1: 1 m/s of lateral speed at 10 m/s, none standing
     assert float(graph.heading_bound(jnp.float32(10.0), float(np.arctan(0.1)))) == pytest.approx(

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import stgjax
-from stgjax import frenet, scenarios
+from stgjax import scenarios
+from stgjax.core import frenet
 from stgjax.scenarios import convert, networks, simulate
 
 pytestmark = pytest.mark.slow  # real SUMO runs

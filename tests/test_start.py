@@ -1,5 +1,5 @@
 """The amortised start: the weights file, its checks, the planner starting from
-it, and a short training run (``stgjax.start``, ``stgjax.train``)."""
+it, and a short training run (``stgjax.core.start``, ``stgjax.train``)."""
 
 import dataclasses
 
@@ -10,7 +10,8 @@ import pytest
 from conftest import SMALL, traffic_scenario
 
 import stgjax
-from stgjax import objective, planner, start, train
+from stgjax import train
+from stgjax.core import objective, planner, start
 
 
 def _batch(seeds):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from stgjax import stats
+from stgjax.bench import stats
 
 
 def test_wilson_interval_by_hand():
@@ -54,7 +54,7 @@ def test_key_spread_by_hand():
 
 
 def test_closed_loop_pairs_runs_of_one_scenario_by_hand():
-    from stgjax import cosim_report
+    from stgjax.bench import loop_report as cosim_report
 
     def run(planner, index, progress, gap):
         return dict(planner=planner, density="low", index=index, stress=None, progress=progress,

@@ -8,7 +8,7 @@ import pytest
 from conftest import SMALL, traffic_scenario
 
 import stgjax
-from stgjax import config, parallel, planner
+from stgjax.core import config, parallel, planner
 
 # one GAT layer: these tests are about the numbers, not the network (compiles faster)
 TINY = SMALL.replace(

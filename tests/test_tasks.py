@@ -8,7 +8,7 @@ import sumolib
 from conftest import SMALL
 
 import stgjax
-from stgjax import frenet, metrics
+from stgjax.core import frenet, metrics
 from stgjax.scenarios import networks, tasks
 
 pytestmark = pytest.mark.slow  # end to end: SUMO, the bench, closed loop
@@ -74,7 +74,7 @@ def test_merge_set_up(merge):
     names = dict(merge.meta)["actors"]
     target, nxt = names.index("target_lane"), names.index("next_lane")
     assert merge.actors.shape == (251, 24, 2)  # 25 s recorded
-    assert int(merge.task) == stgjax.types.FSPS
+    assert int(merge.task) == stgjax.core.types.FSPS
     np.testing.assert_allclose(float(merge.limits.v_rec), 60 * KMH, rtol=1e-6)
     np.testing.assert_allclose(float(merge.ego[2]), 50 * KMH, rtol=1e-6)
     speed = np.asarray(merge.actor_speed)

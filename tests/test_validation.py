@@ -11,7 +11,8 @@ import pytest
 from conftest import constant_speed_actors
 
 import stgjax
-from stgjax import bench, checks, predict
+from stgjax.bench import table as bench
+from stgjax.core import checks, predict
 from stgjax.scenarios import __main__ as scenarios_cli
 
 ACTORS, SPEED = constant_speed_actors([30.0, -20.0], [0.0, 3.2], [15.0, 20.0])
@@ -217,7 +218,7 @@ def test_help_shows_defaults(capsys):
 
 
 def test_one_spelling_per_flag_and_help_for_every_option(tmp_path, capsys):
-    from stgjax import cosim_bench
+    from stgjax.bench import sumo as cosim_bench
 
     common = ["--n", "3", "--densities", "low", "--cache", str(tmp_path)]
     assert bench.parse([*common, "--out", str(tmp_path)]).n_per_density == 3
@@ -271,7 +272,7 @@ def test_scenario_time_step_must_match_the_config():
 
 
 def test_a_cache_that_cannot_hold_files_is_named_before_any_work(tmp_path, capsys, monkeypatch):
-    from stgjax import cosim_bench
+    from stgjax.bench import sumo as cosim_bench
 
     blocker = tmp_path / "a_file"
     blocker.write_text("")
@@ -288,12 +289,17 @@ def test_a_cache_that_cannot_hold_files_is_named_before_any_work(tmp_path, capsy
 
 
 def test_closed_loop_bench_arguments_are_named(tmp_path, capsys):
-    from stgjax import cosim_bench
+    from stgjax.bench import cli
+    from stgjax.bench import sumo as cosim_bench
 
     base = ["--out", str(tmp_path), "--cache", str(tmp_path)]
     args = cosim_bench.parse(base)
-    assert args.safety_margin == cosim_bench.CLOSED_LOOP_MARGIN == 1.0
-    assert args.heading_max == cosim_bench.CLOSED_LOOP_HEADING == 0.15
+    # a repeated density is run once, in the order first given, by every benchmark
+    again = ["--densities", "high,low,high,low"]
+    assert cosim_bench.parse([*base, *again]).densities == ["high", "low"]
+    assert bench.parse([*base, *again]).densities == ["high", "low"]
+    assert args.safety_margin == cli.CLOSED_LOOP_MARGIN == 1.0
+    assert args.heading_max == cli.CLOSED_LOOP_HEADING == 0.15
     assert args.lateral_hold == predict.LATERAL_HOLD == 2.0
     for extra, match in (
         (["--duration", "inf"], "--duration"),

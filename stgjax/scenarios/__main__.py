@@ -6,7 +6,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from stgjax import atomic, scenarios
+from stgjax import scenarios
+from stgjax.core import atomic
 
 
 def main(argv: list[str] | None = None) -> int:

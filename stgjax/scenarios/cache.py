@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stgjax import atomic
+from stgjax.core import atomic
 
 CACHE_VERSION = 3  # 3: networks keyed by their content without netconvert's header
 

@@ -11,7 +11,7 @@ import functools
 
 import numpy as np
 
-from stgjax import types
+from stgjax.core import types
 from stgjax.scenarios import simulate
 
 
@@ -33,7 +33,7 @@ def to_frenet_arrays(raw: list[dict], net_file: str, max_actors: int) -> dict[st
     import jax
     import jax.numpy as jnp
 
-    from stgjax import frenet
+    from stgjax.core import frenet
 
     net = _net(net_file)
     out: dict[str, list] = {k: [] for k in FIELDS}
@@ -105,7 +105,7 @@ def assemble(arrays: dict[str, np.ndarray], metas: list[dict], task: int = 0):
     import jax
     import jax.numpy as jnp
 
-    from stgjax import frenet, types
+    from stgjax.core import frenet, types
 
     n = arrays["ego"].shape[0]
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731

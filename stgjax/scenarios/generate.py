@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stgjax.core.types import DEFAULT_MAX_ACTORS
 from stgjax.scenarios import networks, simulate
 from stgjax.scenarios.cache import (
     CACHE_VERSION,
@@ -43,7 +44,6 @@ from stgjax.scenarios.cache import (
     save_chunk,
 )
 from stgjax.scenarios.convert import FIELDS, assemble, to_frenet_arrays
-from stgjax.types import DEFAULT_MAX_ACTORS
 
 CHUNK = 25  # scenarios per SUMO run
 DENSITIES = {  # actors around the ego over the horizon, and the flow that yields them

@@ -20,7 +20,7 @@ from xml.etree import ElementTree
 import sumo
 import sumolib
 
-from stgjax import atomic
+from stgjax.core import atomic
 
 SPEED_LIMIT = 80 / 3.6  # m/s
 LANE_WIDTH = 3.2  # m

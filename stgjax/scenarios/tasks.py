@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stgjax.core.types import DEFAULT_MAX_ACTORS
 from stgjax.scenarios import networks, simulate
 from stgjax.scenarios.cache import (
     CACHE_VERSION,
@@ -40,7 +41,6 @@ from stgjax.scenarios.cache import (
 )
 from stgjax.scenarios.generate import terminate_as_exit
 from stgjax.scenarios.simulate import Vehicle
-from stgjax.types import DEFAULT_MAX_ACTORS
 
 TASK_VERSION = 1
 MAX_POINTS = 128  # reference-path vertices
@@ -239,7 +239,7 @@ def build(
     import jax
     import jax.numpy as jnp
 
-    from stgjax import builders, frenet, types
+    from stgjax.core import builders, frenet, types
 
     if not duration > simulate.HORIZON * simulate.STEP:
         raise ValueError(
