@@ -64,10 +64,10 @@ def main(argv=None) -> None:
     one = jax.tree.map(lambda x: x[None], bare)
     params, opt_state = stgjax.init(sc, cfg)  # shapes to compile on
     # ahead of time, before any call: a call would fill the compiled-function cache
-    plan_aot = planner._single_device(cfg).lower(one, key, {})
-    replan_aot = replanning._optimise_jit.lower(params, opt_state, bare, {}, few, False)
+    plan_aot = planner.single_device(cfg).lower(one, key, {})
+    replan_aot = replanning.optimise_jit.lower(params, opt_state, bare, {}, few, False)
     warm = replanning.Warm(params, opt_state, jax.numpy.bool_(True), np.int32(n))
-    warm_aot = replanning._warm_program(cfg).lower(bare, key, {}, warm)
+    warm_aot = replanning.warm_program(cfg).lower(bare, key, {}, warm)
     compile_s = {
         "plan": seconds(plan_aot.compile),
         "replan": seconds(replan_aot.compile),

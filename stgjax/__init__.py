@@ -18,7 +18,7 @@ Subpackages: ``core`` (the planner, no SUMO), ``baselines`` (MFP), ``worlds``
 (``python -m stgjax.bench`` and the closed-loop benchmarks).
 """
 
-from stgjax.core.builders import index, make_scenario, road, scene_at, stack
+from stgjax.core.builders import index, make_scenario, stack
 from stgjax.core.config import (
     ModelConfig,
     OptimiserConfig,
@@ -32,6 +32,7 @@ from stgjax.core.objective import rollout
 from stgjax.core.parallel import plan_batch
 from stgjax.core.planner import init, plan
 from stgjax.core.replanning import plan_warm, replan
+from stgjax.core.scenes import road, scene_at
 from stgjax.core.types import DTT, FSPS, Limits, Metrics, Plan, Scenario, Task
 from stgjax.worlds.replay import drive
 

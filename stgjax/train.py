@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from stgjax.core import atomic, objective, planner, start
+from stgjax.core import atomic, objective, optimise, planner, start
 from stgjax.core.config import PlannerConfig
 from stgjax.core.types import Scenario
 
@@ -128,10 +128,10 @@ def batch_loss(stacked: Any, batch: Scenario, cfg: PlannerConfig) -> jax.Array:
 
 def init_starts(single: Scenario, cfg: PlannerConfig, tc: TrainConfig) -> Any:
     """(M, ...) the networks' initial variables: network 0 the neutral plan
-    (``planner.neutral``), network m > 0 drawn from ``fold_in(key(seed), m)``."""
+    (``optimise.neutral``), network m > 0 drawn from ``fold_in(key(seed), m)``."""
     key = jax.random.key(tc.seed)
     nets = [planner.init(single, cfg, jax.random.fold_in(key, m))[0] for m in range(tc.starts)]
-    nets[0] = planner.neutral(nets[0], True)
+    nets[0] = optimise.neutral(nets[0], True)
     return jax.tree.map(lambda *x: jnp.stack(x), *nets)
 
 

@@ -133,10 +133,10 @@ def test_warmup_compiles_what_a_step_runs():
     ctrl = control.Controller(planner=stand)
     seconds = ctrl.warmup(template)
     assert seconds > 0.0
-    sizes = (control._critical_jit._cache_size(), control._fail_safe_jit._cache_size())
+    sizes = (control.critical_jit._cache_size(), control.fail_safe_jit._cache_size())
     scene = stgjax.scene_at(template, [5.0, 0.0, 10.0, 0.0], [0.0, 0.0], [[40.0, 4.0]], [10.0])
     ctrl.step(ctrl.init(0), scene)
-    assert (control._critical_jit._cache_size(), control._fail_safe_jit._cache_size()) == sizes
+    assert (control.critical_jit._cache_size(), control.fail_safe_jit._cache_size()) == sizes
 
 
 def test_the_names_an_adapter_needs_are_exported():

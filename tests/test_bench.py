@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from stgjax.bench import plan as bench_plan
+from stgjax.bench import report
 from stgjax.bench import table as bench
 
 
@@ -175,7 +176,7 @@ def test_summarize_by_hand():
         risk=np.array([0.0, 0.0, 0.0, 4.0]),
         distance=np.array([10.0, 0.0, 30.0, 20.0]),
     )
-    s = bench.summarize(per)
+    s = report.summarize(per)
     assert s["success_rate"] == 0.75 and s["discomfort_median"] == 2.0
     assert s["distance_mean"] == 20.0 and s["distance_iqr"] == 10.0  # 25 - 15
 

@@ -9,7 +9,7 @@ import pytest
 from conftest import SMALL, T
 
 import stgjax
-from stgjax.core import builders, control, failsafe, predict
+from stgjax.core import control, failsafe, predict, scenes
 from stgjax.worlds import base
 
 DT, N = 0.1, SMALL.horizon
@@ -130,7 +130,7 @@ def test_scene_at_keeps_the_nearest_actors_and_names_bad_input():
     speed, accel = rng.uniform(10, 20, n), np.zeros(n)
     size = np.tile([4.5, 1.8], (n, 1))
     # a stopped plan's round-off: -1e-7 m/s is taken as standing
-    sc = builders.scene_at(template, [5.0, 0.0, -1e-7, 0.0], [0, 0], sd, speed, accel, size)
+    sc = scenes.scene_at(template, [5.0, 0.0, -1e-7, 0.0], [0, 0], sd, speed, accel, size)
     assert float(sc.ego[2]) == 0.0
     nearest = np.sort(np.abs(sd[:, 0] - 5.0))[:a]
     kept = np.sort(np.abs(np.asarray(sc.actors[0, :, 0]) - 5.0))
@@ -142,23 +142,23 @@ def test_scene_at_keeps_the_nearest_actors_and_names_bad_input():
         np.asarray(sc.actor_speed[0]) * N * DT,
         rtol=1e-4,
     )
-    few = builders.scene_at(
+    few = scenes.scene_at(
         template, [5.0, 0.0, 20.0, 0.0], [0, 0], sd[:3], speed[:3], accel[:3], size[:3]
     )
     assert int(np.asarray(few.actor_valid[0]).sum()) == 3
-    empty = builders.scene_at(
+    empty = scenes.scene_at(
         template, [5.0, 0.0, 20.0, 0.0], [0, 0], np.zeros((0, 2)), [], [], np.zeros((0, 2))
     )
     assert not bool(np.asarray(empty.actor_valid).any())
     with pytest.raises(ValueError, match="speed has shape"):
-        builders.scene_at(template, [0, 0, 20, 0], [0, 0], sd, speed[:-1], accel, size)
+        scenes.scene_at(template, [0, 0, 20, 0], [0, 0], sd, speed[:-1], accel, size)
     with pytest.raises(ValueError, match="ego has shape"):
-        builders.scene_at(template, [0, 0, 20], [0, 0], sd, speed, accel, size)
+        scenes.scene_at(template, [0, 0, 20], [0, 0], sd, speed, accel, size)
     with pytest.raises(ValueError, match="must return"):
-        builders.scene_at(
+        scenes.scene_at(
             template, [0, 0, 20, 0], [0, 0], sd, speed, accel, size, lambda *a: np.zeros((3, 2))
         )
-    braking = builders.scene_at(
+    braking = scenes.scene_at(
         template, [0, 0, 20, 0], [0, 0], sd[:1], [10.0], [0.0], size[:1], predict.braking(8.0)
     )
     # 10 m/s braking at 8 m/s^2 stops 10^2 / 16 m on
@@ -172,23 +172,23 @@ def test_scene_at_holds_the_lateral_speed_and_names_bad_input():
     sd, size = np.array([[10.0, -3.2], [-20.0, 3.2]]), np.tile([4.5, 1.8], (2, 1))  # nearest first
     speed, accel, lateral = np.array([15.0, 18.0]), np.zeros(2), np.array([1.0, -0.5])
     ego = [0.0, 0.0, 20.0, 0.0]
-    sc = builders.scene_at(
+    sc = scenes.scene_at(
         template, ego, [0, 0], sd, speed, accel, size, lateral_speed=lateral, lateral_hold=2.0
     )
     # by hand: d(t) = d0 + v_lat min(t, 2 s); s at constant velocity as without it
     t = np.minimum(np.arange(N + 1) * DT, 2.0)[:, None]
     np.testing.assert_allclose(np.asarray(sc.actors[:, :2, 1]), sd[:, 1] + t * lateral, atol=1e-5)
-    flat = builders.scene_at(template, ego, [0, 0], sd, speed, accel, size)
+    flat = scenes.scene_at(template, ego, [0, 0], sd, speed, accel, size)
     np.testing.assert_allclose(np.asarray(sc.actors[..., 0]), np.asarray(flat.actors[..., 0]))
     np.testing.assert_allclose(np.asarray(sc.actor_speed), np.asarray(flat.actor_speed))
-    none = builders.scene_at(
+    none = scenes.scene_at(
         template, ego, [0, 0], sd, speed, accel, size, lateral_speed=lateral, lateral_hold=0.0
     )
     np.testing.assert_array_equal(np.asarray(none.actors), np.asarray(flat.actors))
     with pytest.raises(ValueError, match="lateral_speed has shape"):
-        builders.scene_at(template, ego, [0, 0], sd, speed, accel, size, lateral_speed=[1.0])
+        scenes.scene_at(template, ego, [0, 0], sd, speed, accel, size, lateral_speed=[1.0])
     with pytest.raises(ValueError, match="lateral_hold=-1"):
-        builders.scene_at(template, ego, [0, 0], sd, speed, accel, size, lateral_hold=-1.0)
+        scenes.scene_at(template, ego, [0, 0], sd, speed, accel, size, lateral_hold=-1.0)
 
 
 def test_the_lateral_speed_is_the_change_of_d_over_the_window():
@@ -219,7 +219,7 @@ def test_a_car_moving_into_the_lane_is_a_lead_within_the_horizon():
     ego = [0.0, 0.0, 20.0, 0.0]
 
     def scene(hold):
-        return builders.scene_at(
+        return scenes.scene_at(
             template, ego, [0, 0], sd, [15.0], [0.0], size, lateral_speed=[1.0], lateral_hold=hold
         )
 
@@ -253,7 +253,7 @@ def test_a_car_predicted_to_move_into_the_lane_is_the_fail_safes_lead():
     sd, size = np.array([[24.5, -3.2]]), np.array([[4.5, 1.8]])
 
     def scene(hold):
-        return builders.scene_at(
+        return scenes.scene_at(
             template,
             [0, 0, 20, 0],
             [0, 0],

@@ -144,7 +144,7 @@ def test_sumo_driving_its_own_ego_replays_the_recording(batch):
     # SL2015 in closed loop is the recorded run: the same seed, nobody else in control
     one = stgjax.index(batch, 2)
     r = cosim.run(one, "SL2015", CFG, cosim.CosimConfig(duration=5.0))
-    np.testing.assert_allclose(r.positions, np.asarray(one.sl2015), atol=1e-3)
+    np.testing.assert_allclose(r.positions, np.asarray(one.recorded), atol=1e-3)
 
 
 def _lead_of_ego(scenario):

@@ -13,7 +13,7 @@ import pytest
 from conftest import SMALL, T, constant_speed_actors, traffic_scenario
 
 import stgjax
-from stgjax.core import behavior, metrics, objective, planner
+from stgjax.core import behavior, metrics, objective, optimise, planner
 from stgjax.core.model import STGNet
 from stgjax.core.types import DTT, Limits
 
@@ -134,7 +134,9 @@ def test_the_starts_keep_the_best_of_the_random_the_neutral_and_a_second_random_
     assert int(best.attempts) == 2 and int(random.attempts) == 1
     assert int(best.steps) > int(random.steps)  # both attempts' steps counted
     # the neutral attempt alone: the same function with the neutral weights
-    params, opt_state = planner._init(sc, two, jax.random.fold_in(jax.random.key(0), 1), True)
+    params, opt_state = optimise.init_params(
+        sc, two, jax.random.fold_in(jax.random.key(0), 1), True
+    )
     neutral = stgjax.replan(sc, two, params, opt_state)
     want = min(float(random.objective), float(neutral.objective))
     np.testing.assert_allclose(float(best.objective), want, rtol=1e-3)
@@ -142,7 +144,7 @@ def test_the_starts_keep_the_best_of_the_random_the_neutral_and_a_second_random_
     # fold_in(key, 2), the best of the three kept (all three feasible here, so
     # the lowest objective)
     three = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, starts=3, restarts=0))
-    params, opt_state = planner._init(sc, three, jax.random.fold_in(jax.random.key(0), 2))
+    params, opt_state = optimise.init_params(sc, three, jax.random.fold_in(jax.random.key(0), 2))
     third = stgjax.replan(sc, three, params, opt_state)
     got = stgjax.plan(sc, three)
     assert int(got.attempts) == 3
@@ -166,9 +168,9 @@ PULL = SMALL.replace(
 @functools.partial(jax.jit, static_argnames=("cfg", "pulled"))
 def _attempt(r, sc, cfg, key, pulled):
     """Attempt ``r`` of ``plan`` alone, its pull on or off."""
-    params, opt_state = planner._start(r, sc, cfg, key)
-    pull = planner._pull_target(r, sc, cfg) if pulled else None
-    return planner._optimise(params, opt_state, sc, cfg, pull=pull)
+    params, opt_state = optimise.attempt_start(r, sc, cfg, key)
+    pull = optimise.pull_target(r, sc, cfg) if pulled else None
+    return optimise.optimise(params, opt_state, sc, cfg, pull=pull)
 
 
 def test_the_pull_takes_the_first_start_toward_the_best_mfp_candidate():
@@ -178,22 +180,22 @@ def test_the_pull_takes_the_first_start_toward_the_best_mfp_candidate():
     key = jax.random.key(3)
     shifted, s0 = objective.shift(sc)
     target = mfp.best_candidate(shifted, PULL).positions.at[:, 0].add(s0)
-    weight, got_target = planner._pull_target(jnp.int32(0), sc, PULL)
+    weight, got_target = optimise.pull_target(jnp.int32(0), sc, PULL)
     assert float(weight) == 1.0
     np.testing.assert_allclose(got_target[:, 0] + s0, target[:, 0], atol=1e-4)
     # only attempt 0 is pulled
-    assert float(planner._pull_target(jnp.int32(1), sc, PULL)[0]) == 0.0
+    assert float(optimise.pull_target(jnp.int32(1), sc, PULL)[0]) == 0.0
     # attempt 0 starts from the neutral plan of its weights, those of the start
     # seed (0), whatever the key
     seeded = jax.random.fold_in(jax.random.key(0), 0)
-    neutral = planner.neutral(planner._init(sc, PULL, seeded)[0], True)
-    start, opt_state = planner._start(jnp.int32(0), sc, PULL, key)
+    neutral = optimise.neutral(optimise.init_params(sc, PULL, seeded)[0], True)
+    start, opt_state = optimise.attempt_start(jnp.int32(0), sc, PULL, key)
     for a, b in zip(jax.tree.leaves(start), jax.tree.leaves(neutral), strict=True):
         np.testing.assert_array_equal(a, b)
     # its first step descends the objective plus the pull: Adam's first moment
     # after one step is (1 - b1) times the clipped gradient, against plain
     # autodiff of loss + weight * squared distance
-    one = planner._optimise(start, opt_state, sc, PULL, budget=1, pull=(weight, got_target))
+    one = optimise.optimise(start, opt_state, sc, PULL, budget=1, pull=(weight, got_target))
 
     def pulled_loss(p):
         out = objective.rollout(p, shifted, PULL)
@@ -218,8 +220,8 @@ def test_the_pull_takes_the_first_start_toward_the_best_mfp_candidate():
     assert int(pulled.steps) >= 8, int(pulled.steps)
     assert int(_attempt(jnp.int32(0), sc, PULL, key, False).steps) < 8
     # no pull: attempt 0 is the start seed's random draw, as without the MFP start
-    draw, _ = planner._start(jnp.int32(0), sc, SMALL, key)
-    want, _ = planner._init(sc, SMALL, seeded)
+    draw, _ = optimise.attempt_start(jnp.int32(0), sc, SMALL, key)
+    want, _ = optimise.init_params(sc, SMALL, seeded)
     for a, b in zip(jax.tree.leaves(draw), jax.tree.leaves(want), strict=True):
         np.testing.assert_array_equal(a, b)
 
@@ -256,7 +258,7 @@ def test_the_starts_draw_from_the_start_seed_and_the_restarts_from_the_key():
     np.testing.assert_array_equal(a.positions, b.positions)
 
     def data(r, cfg, key):
-        return jax.random.key_data(planner._attempt_key(jnp.int32(r), cfg, key))
+        return jax.random.key_data(optimise.attempt_key(jnp.int32(r), cfg, key))
 
     def want(seed, r):
         return jax.random.key_data(jax.random.fold_in(jax.random.key(seed), r))

@@ -10,7 +10,7 @@ import pytest
 from conftest import SMALL, constant_speed_actors, traffic_scenario
 
 import stgjax
-from stgjax.core import behavior, graph, metrics, objective, planner
+from stgjax.core import behavior, graph, metrics, objective, optimise, planner
 
 
 def assert_plans_close(a, b, atol=1e-4, loss_rtol=1e-4):
@@ -76,7 +76,7 @@ def test_deferred_weight_gradient_equals_autodiff(attention):
 def test_second_scenario_does_not_recompile():
     a, b = traffic_scenario(2), traffic_scenario(3)
     stgjax.plan(a, SMALL)
-    compiled = planner._single_device(SMALL)
+    compiled = planner.single_device(SMALL)
     before = compiled._cache_size()
     stgjax.plan(b, SMALL)
     stgjax.plan(b.replace(meta=(("density", "high"),)), SMALL)  # host metadata is stripped
@@ -232,7 +232,7 @@ def test_plan_warm_is_replan_then_plan_in_one_compiled_program():
     again = stgjax.plan_warm(hard, SMALL, key2, stuck.params, stuck.opt_state, iters=3)
     assert int(again.attempts) >= 1 and int(again.steps) > 3
     # warm or cold, one compiled function for this config and padding
-    assert replanning._warm_program(SMALL)._cache_size() == 1
+    assert replanning.warm_program(SMALL)._cache_size() == 1
     with pytest.raises(ValueError, match="iters=0 must be an int in 1..15"):
         stgjax.plan_warm(sc, SMALL, key, ref.params, ref.opt_state, iters=0)
     with pytest.raises(ValueError, match="replan_iters=16 exceeds cfg.optimiser.iters=15"):
@@ -265,7 +265,7 @@ def test_neutral_start_takes_the_middle_of_every_window():
     # each step is the mean of its virtual nodes; on an empty road from the middle
     # lane the lateral window is symmetric and the ego keeps its lane
     sc = stgjax.make_scenario([0.0, 0.0, 18.0, 0.0])
-    params, _ = planner._init(sc, SMALL, jax.random.key(1), centred=True)
+    params, _ = optimise.init_params(sc, SMALL, jax.random.key(1), centred=True)
     out = objective.rollout(params, sc, SMALL)
     np.testing.assert_allclose(np.asarray(out.positions[:, 1]), 0.0, atol=1e-6)
     state = jnp.concatenate([sc.ego, sc.ego_accel])
@@ -276,5 +276,5 @@ def test_neutral_start_takes_the_middle_of_every_window():
     np.testing.assert_allclose(
         np.asarray(out.positions[1]), [float(v_s.mean()), float(v_d.mean())], atol=1e-5
     )
-    random, _ = planner._init(sc, SMALL, jax.random.key(1))
+    random, _ = optimise.init_params(sc, SMALL, jax.random.key(1))
     assert not np.allclose(objective.rollout(random, sc, SMALL).positions, out.positions)

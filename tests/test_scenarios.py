@@ -45,7 +45,8 @@ def test_shapes_masks_and_contract(medium):
     n, a = 6, 24
     chex.assert_shape(medium.ego, (n, 4))
     chex.assert_shape(
-        [medium.actors, medium.actor_valid, medium.sl2015], [(n, 51, a, 2), (n, 51, a), (n, 51, 2)]
+        [medium.actors, medium.actor_valid, medium.recorded],
+        [(n, 51, a, 2), (n, 51, a), (n, 51, 2)],
     )
     chex.assert_type([medium.actor_valid, medium.ego], [bool, np.float32])
     counts = actor_counts(medium)
@@ -114,7 +115,7 @@ def test_frenet_matches_sumo_lane_position_and_bumper_shift(cache):
 
 
 def test_sl2015_starts_at_the_ego_state(medium):
-    np.testing.assert_allclose(medium.sl2015[:, 0], medium.ego[:, :2], atol=1e-6)
+    np.testing.assert_allclose(medium.recorded[:, 0], medium.ego[:, :2], atol=1e-6)
 
 
 CURVED_NODES = """<nodes><node id="A" x="0" y="0"/><node id="B" x="600" y="250"/></nodes>"""

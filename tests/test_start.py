@@ -11,7 +11,7 @@ from conftest import SMALL, traffic_scenario
 
 import stgjax
 from stgjax import train
-from stgjax.core import objective, planner, start
+from stgjax.core import objective, optimise, planner, start
 
 
 def _batch(seeds):
@@ -81,7 +81,7 @@ def test_a_short_training_run_lowers_the_objective_from_the_neutral_plan(trained
     batch = _batch(range(8))
     cfg = train.planner_config(SMALL)
     neutral, _ = planner.init(traffic_scenario(0), cfg, jax.random.key(0))
-    neutral = jax.tree.map(lambda x: x[None], planner.neutral(neutral, True))
+    neutral = jax.tree.map(lambda x: x[None], optimise.neutral(neutral, True))
     before = np.mean(np.asarray(train.batch_loss(neutral, batch, cfg)))
     after = np.mean(np.asarray(train.batch_loss(variables, batch, cfg)))
     assert after < before

@@ -41,7 +41,7 @@ def test_a_sweep_of_eight_values_is_one_compiled_call_and_each_value_plans_alone
     sc = traffic_scenario(3)
     batch = stgjax.stack([sc] * 8)
     b1 = np.linspace(25.0, 200.0, 8).astype(np.float32)
-    fn = parallel._batched(CFG.static(), (jax.local_devices()[0],), "map")
+    fn = parallel.batched(CFG.static(), (jax.local_devices()[0],), "map")
     before = fn._cache_size()
     sweep = stgjax.plan_batch(batch, CFG.with_numbers({"potential.b1": b1}), devices=1)
     flipped = stgjax.plan_batch(batch, CFG.with_numbers({"potential.b1": b1[::-1]}), devices=1)

@@ -119,11 +119,11 @@ def test_exit_set_up(exit_ramp):
 @pytest.mark.parametrize("name", ["merge", "exit_ramp"])
 def test_sl2015_starts_at_the_ego_state(name, request):
     sc = request.getfixturevalue(name)
-    np.testing.assert_allclose(np.asarray(sc.sl2015[0]), np.asarray(sc.ego[:2]), atol=1e-5)
-    assert bool(sc.sl2015_valid)
+    np.testing.assert_allclose(np.asarray(sc.recorded[0]), np.asarray(sc.ego[:2]), atol=1e-5)
+    assert bool(sc.recorded_valid)
     # SUMO's ego keeps to max(start speed, v_rec): finite differences of s, with 1 %
     # for the frame (off the path, ds/dt = v / (1 - curvature * d) on the blend)
-    v = np.diff(np.asarray(sc.sl2015[:, 0])) / 0.1
+    v = np.diff(np.asarray(sc.recorded[:, 0])) / 0.1
     assert v.max() <= 1.01 * max(float(sc.ego[2]), float(sc.limits.v_rec))
 
 

@@ -139,7 +139,7 @@ def mfp_plan(
 
 
 def best_candidate(scenario: Scenario, cfg: PlannerConfig, mfp: MFPConfig = MFPConfig()) -> MFPPlan:
-    """``mfp_plan`` traceable (no jit): also STG's first start (``planner._start``)."""
+    """``mfp_plan`` traceable (no jit): also STG's first start (``optimise.attempt_start``)."""
     positions, ok, terminal = candidates(scenario, cfg, mfp)
     feasible = jax.vmap(metrics.is_feasible, in_axes=(0, None, None))(positions, scenario, cfg)
     feasible = feasible & ok

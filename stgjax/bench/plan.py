@@ -116,7 +116,7 @@ def plan_stg(all_sc, cfg, key, devices, clock: Clock) -> tuple[Any, dict, Any]:
 
     def call(sl: slice, k: jax.Array) -> tuple[Any, tuple, Any]:
         part = jax.tree.map(lambda x: x[sl], all_sc)
-        part = parallel._pad(part, sl.stop - sl.start, size)  # the last call: padded
+        part = parallel.pad(part, sl.stop - sl.start, size)  # the last call: padded
         return parallel.prepare(part, cfg, k, None if distributed else len(devices), "map")
 
     fn, fn_args, _ = call(pieces[0], key)
@@ -272,3 +272,15 @@ def gap_summary(g: np.ndarray) -> dict[str, float]:
         "max": float(np.max(g)),
         "infeasible": int(np.sum(~np.isfinite(g))),
     }
+
+
+def compile_cache(cache: str | None, off: bool = False) -> None:
+    """JAX's persistent compilation cache in ``<cache>/xla`` (a repeat run loads
+    the compiled planner instead of compiling it), unless ``off`` (``--no-compile-cache``)
+    or the user has configured a cache folder already."""
+    if off:
+        jax.config.update("jax_enable_compilation_cache", False)
+    elif not jax.config.jax_compilation_cache_dir:
+        from stgjax.scenarios import cache_dir
+
+        jax.config.update("jax_compilation_cache_dir", str(cache_dir(cache) / "xla"))

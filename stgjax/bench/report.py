@@ -32,7 +32,29 @@ PAPER = {  # Table II: median discomfort [m/s^3], risk, distance [m]; success ra
     },
 }
 PLANNERS = ("STG", "MFP", "SL2015")
+
 METRICS = ("discomfort", "risk", "distance")
+SCORES = (*METRICS, "u_total")  # U_total: eq. (21), the objective all planners are ranked by
+
+
+def summarize(per: dict[str, np.ndarray]) -> dict[str, float]:
+    """Success rate and median / mean / IQR of each metric over the successes."""
+    ok = np.asarray(per["feasible"], bool)
+    out: dict[str, float] = dict(n=int(ok.size), n_success=int(ok.sum()))
+    out["success_rate"] = float(ok.mean()) if ok.size else float("nan")
+    for name in SCORES:
+        if name not in per:
+            continue
+        x = np.asarray(per[name], float)[ok]
+        if x.size:
+            q1, q3 = np.percentile(x, [25, 75])
+            out.update(
+                {f"{name}_median": float(np.median(x)), f"{name}_mean": float(x.mean()),
+                 f"{name}_iqr": float(q3 - q1)}
+            )  # fmt: skip
+        else:
+            out.update({f"{name}_median": None, f"{name}_mean": None, f"{name}_iqr": None})
+    return out
 
 
 def _fmt(x: Any, digits: int = 2) -> str:
@@ -162,7 +184,7 @@ def figures(out: Path, batches, all_sc, plans, mfp_plans, per_scenario, failures
     )
     for density, b in batches.items():
         j = offsets[density]
-        drawn = {"STG": plans.positions[j], "MFP": mfp_plans.positions[j], "SL2015": b.sl2015[0]}
+        drawn = {"STG": plans.positions[j], "MFP": mfp_plans.positions[j], "SL2015": b.recorded[0]}
         title = f"{density} density, scenario 0"
         viz.save(
             viz.draw_scenario(stgjax.index(b, 0), drawn, title=title),
@@ -174,7 +196,7 @@ def figures(out: Path, batches, all_sc, plans, mfp_plans, per_scenario, failures
         viz.save(
             viz.draw_scenario(
                 stgjax.index(batches[f["density"]], f["index"]),
-                {"STG": plans.positions[j], "SL2015": all_sc.sl2015[j]},
+                {"STG": plans.positions[j], "SL2015": all_sc.recorded[j]},
                 title=f"STG failure ({f['cause']}): {f['density']} #{f['index']}",
             ),
             path,
@@ -184,7 +206,7 @@ def figures(out: Path, batches, all_sc, plans, mfp_plans, per_scenario, failures
 
 def starts_markdown(starts: dict | None) -> list[str]:
     """The default start beside the paper's random start, and their gaps to
-    the reference (``bench._starts``), as Markdown lines (none without)."""
+    the reference (``draws.starts``), as Markdown lines (none without)."""
     if not starts or len(next(iter(starts["densities"].values()))) < 2 and not _has_gap(starts):
         return []
     names = list(next(iter(starts["densities"].values())))

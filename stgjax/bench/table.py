@@ -27,30 +27,17 @@ import numpy as np
 
 from stgjax.bench import cli, draws, stats
 from stgjax.bench import plan as bench_plan
-from stgjax.bench.report import METRICS, PAPER, PLANNERS, figures, gap_figure, markdown, table
+from stgjax.bench.report import (
+    PAPER,
+    PLANNERS,
+    SCORES,
+    figures,
+    gap_figure,
+    markdown,
+    summarize,
+    table,
+)
 from stgjax.core import atomic
-
-SCORES = (*METRICS, "u_total")  # U_total: eq. (21), the objective all planners are ranked by
-
-
-def summarize(per: dict[str, np.ndarray]) -> dict[str, float]:
-    """Success rate and median / mean / IQR of each metric over the successes."""
-    ok = np.asarray(per["feasible"], bool)
-    out: dict[str, float] = dict(n=int(ok.size), n_success=int(ok.sum()))
-    out["success_rate"] = float(ok.mean()) if ok.size else float("nan")
-    for name in SCORES:
-        if name not in per:
-            continue
-        x = np.asarray(per[name], float)[ok]
-        if x.size:
-            q1, q3 = np.percentile(x, [25, 75])
-            out.update(
-                {f"{name}_median": float(np.median(x)), f"{name}_mean": float(x.mean()),
-                 f"{name}_iqr": float(q3 - q1)}
-            )  # fmt: skip
-        else:
-            out.update({f"{name}_median": None, f"{name}_mean": None, f"{name}_iqr": None})
-    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,9 +54,7 @@ class BenchConfig:
     out: str = "results"
     cache: str | None = None
     figures: bool = True
-    keys: tuple[int, ...] | None = (
-        None  # planner PRNG keys (None: the seed); the first is Table II's
-    )
+    keys: tuple[int, ...] | None = None  # planner PRNG keys (None: the seed); the first: Table II's
     # OptimiserConfig.start_seed values (None: the config's); the first is Table II's
     start_seeds: tuple[int, ...] | None = None
     random_start: bool = True  # also STG from the paper's random start, beside the default
@@ -198,7 +183,7 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
     per_all = {
         "STG": bench_plan.metrics_table(plans.positions, all_sc, cfg),
         "MFP": bench_plan.metrics_table(mfp_plans.positions, all_sc, cfg),
-        "SL2015": bench_plan.metrics_table(all_sc.sl2015, all_sc, cfg),
+        "SL2015": bench_plan.metrics_table(all_sc.recorded, all_sc, cfg),
     }
     per_all["MFP"]["feasible"] &= np.asarray(mfp_plans.found)
     results, per_scenario, failures = _per_density(batches, per_all)
@@ -378,22 +363,10 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
             parser.error("--devices is for one process; jax.distributed uses every device")
 
 
-def _compile_cache(args: argparse.Namespace) -> None:
-    """JAX's persistent compilation cache in ``<cache>/xla`` (a repeat run loads
-    the compiled planner instead of compiling it), unless ``--no-compile-cache``
-    or the user has configured a cache folder already."""
-    if args.no_compile_cache:
-        jax.config.update("jax_enable_compilation_cache", False)
-    elif not jax.config.jax_compilation_cache_dir:
-        from stgjax.scenarios import cache_dir
-
-        jax.config.update("jax_compilation_cache_dir", str(cache_dir(args.cache) / "xla"))
-
-
 def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     os.environ.setdefault("MPLBACKEND", "Agg")  # figures go to files; no display needed
-    _compile_cache(args)
+    bench_plan.compile_cache(args.cache, args.no_compile_cache)
     bench_plan.set_devices(args.devices)
     bench_plan.init_distributed(args)
     t0 = time.perf_counter()

@@ -4,16 +4,18 @@ Modules, from the data up:
 
 - ``types``: the data contracts (``Scenario``, ``Limits``, ``Plan``, ``Metrics``);
 - ``config``: the frozen configurations (``PlannerConfig`` and its parts);
-- ``frenet``, ``builders``: the Frenet frame and host-side builders of scenes;
+- ``frenet``, ``builders``, ``scenes``: the Frenet frame, scenarios from arrays,
+  and a live world's scene each step;
 - ``predict``: actor predictors over the horizon;
 - ``safety``, ``behavior``: the safe distance, the lead, and Routine 1's windows;
 - ``graph``, ``model``: the spatial-temporal graph and the STG network;
 - ``potentials``, ``objective``: the paper's potentials and the optimised loss;
-- ``start``, ``planner``, ``replanning``, ``parallel``: the online optimisation,
+- ``start``, ``optimise``, ``planner``, ``replanning``, ``parallel``: the online optimisation,
   warm replans and batched planning;
-- ``metrics``, ``checks``: scores, feasibility and host-side input checks;
+- ``metrics``, ``checks``, ``validate``: scores, feasibility and host-side
+  input checks;
 - ``failsafe``, ``control``: the receding-horizon controller and its fail-safe;
-- ``atomic``: atomic file writes.
+- ``atomic``: atomic file writes; ``fields``: the configs' field checks.
 """
 
 __all__ = [
@@ -24,17 +26,21 @@ __all__ = [
     "config",
     "control",
     "failsafe",
+    "fields",
     "frenet",
     "graph",
     "metrics",
     "model",
     "objective",
+    "optimise",
     "parallel",
     "planner",
     "potentials",
     "predict",
     "replanning",
     "safety",
+    "scenes",
     "start",
     "types",
+    "validate",
 ]

@@ -1,6 +1,6 @@
 """Host-side builders of scenarios: ``make_scenario`` from plain arrays,
-``stack`` into a batch, ``index`` back out of one, ``road`` (a live
-world's template) and ``scene_at`` from a live world's state.
+``stack`` into a batch and ``index`` back out of one (a live world's scene
+each step: ``scenes``).
 
 They run on the host with numpy, pad to the fixed budgets (actors, lanes,
 reference-path vertices) and end with ``Scenario.validate()``.
@@ -8,7 +8,6 @@ reference-path vertices) and end with ``Scenario.validate()``.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -16,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stgjax.core import frenet, predict
+from stgjax.core import frenet
 from stgjax.core.types import (
     DEFAULT_CAR_SIZE,
     DEFAULT_MAX_ACTORS,
@@ -28,7 +27,9 @@ from stgjax.core.types import (
 )
 
 
-def _array(name: str, value: Any, shape: tuple[int, ...] | None = None) -> np.ndarray:
+def as_array(name: str, value: Any, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    """``value`` as a float64 array of ``shape`` (any shape when None); a
+    ``ValueError`` naming ``name`` otherwise."""
     try:
         out = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as err:
@@ -42,7 +43,7 @@ def _actor_arrays(actors, actor_speed, actor_size, actor_valid, n1: int, dt: flo
     """``make_scenario``'s actor arguments, coerced and checked (unpadded)."""
     if actors is None:
         actors = np.zeros((n1, 0, 2))
-    actors = _array("actors", actors)
+    actors = as_array("actors", actors)
     if actors.ndim != 3 or actors.shape[0] != n1 or actors.shape[2] != 2:
         raise ValueError(f"actors has shape {actors.shape}, expected ({n1}, n_actors, 2)")
     n = actors.shape[1]
@@ -63,10 +64,10 @@ def _actor_arrays(actors, actor_speed, actor_size, actor_valid, n1: int, dt: flo
         raise ValueError(f"actor_valid has shape {actor_valid.shape}, expected {(n1, n)}")
     if actor_speed is None:
         actor_speed = np.gradient(actors[..., 0], axis=0) / dt
-    actor_speed = _array("actor_speed", actor_speed, (n1, n))
+    actor_speed = as_array("actor_speed", actor_speed, (n1, n))
     if actor_size is None:
         actor_size = np.tile(DEFAULT_CAR_SIZE, (n, 1))
-    actor_size = _array("actor_size", actor_size, (n, 2))
+    actor_size = as_array("actor_size", actor_size, (n, 2))
     return actors, actor_speed, actor_size, actor_valid
 
 
@@ -86,7 +87,7 @@ def _padded(actors, actor_speed, actor_size, actor_valid, max_actors: int) -> di
     )  # fmt: skip
 
 
-def _path(reference_path) -> frenet.ReferencePath:
+def as_path(reference_path) -> frenet.ReferencePath:
     """A ``ReferencePath``: as given, from a (P, 2) polyline, or by default a
     straight line along x from -500 to 2000 m (SUMO's scenarios)."""
     if reference_path is None:
@@ -98,12 +99,12 @@ def _path(reference_path) -> frenet.ReferencePath:
 
 def _road(lane_centers, lane_width, task, max_lanes: int) -> tuple[np.ndarray, float, int]:
     """``make_scenario``'s lanes and task, coerced and checked."""
-    lane_centers = _array("lane_centers", lane_centers)
+    lane_centers = as_array("lane_centers", lane_centers)
     if lane_centers.ndim != 1 or not 1 <= lane_centers.size <= max_lanes:
         raise ValueError(f"lane_centers must hold 1..{max_lanes} lane centres [m]")
     if not np.all(np.isfinite(lane_centers)):
         raise ValueError("lane_centers contains NaN or inf")
-    lane_width = float(_array("lane_width", lane_width, ()))
+    lane_width = float(as_array("lane_width", lane_width, ()))
     if isinstance(task, str):
         if task not in TASKS:
             raise ValueError(f"task={task!r}: use one of {sorted(TASKS)}")
@@ -127,7 +128,7 @@ def make_scenario(
     limits: Limits | None = None,
     task: str | int = "DTT",
     reference_path: frenet.ReferencePath | np.ndarray | None = None,
-    sl2015: np.ndarray | None = None,
+    recorded: np.ndarray | None = None,
     horizon: int = 50,
     dt: float = 0.1,
     instantaneous: bool = True,
@@ -155,7 +156,8 @@ def make_scenario(
       task: "DTT" / "FSPS" or 0 / 1.
       reference_path: a ``frenet.ReferencePath`` or a (P, 2) Cartesian
         polyline; default a straight line along x through the origin.
-      sl2015: (N+1, 2) the ego's SUMO trajectory, if there is one.
+      recorded: (N+1, 2) the ego's recorded trajectory (SUMO's SL2015 driver in
+        the SUMO scenarios), if there is one.
       horizon: N.
       dt: the time step of the arrays [s] (``PlannerConfig.dt`` must match).
       instantaneous: True (default) when ``ego``'s speeds are the speeds at
@@ -184,20 +186,20 @@ def make_scenario(
             "k = 0, False for the mean over the last step (SUMO)"
         )
     n1 = horizon + 1
-    ego = _array("ego", ego, (4,))
+    ego = as_array("ego", ego, (4,))
     actors, actor_speed, actor_size, actor_valid = _actor_arrays(
         actors, actor_speed, actor_size, actor_valid, n1, dt, max_actors
     )
-    ego_accel = _array("ego_accel", ego_accel, (2,))
-    ego_size = _array("ego_size", ego_size, (2,))
+    ego_accel = as_array("ego_accel", ego_accel, (2,))
+    ego_size = as_array("ego_size", ego_size, (2,))
     lane_centers, lane_width, task = _road(lane_centers, lane_width, task, max_lanes)
     if limits is None:
         limits = Limits.create()
-    reference_path = _path(reference_path)
-    if sl2015 is None:
-        sl2015_arr, sl2015_valid = np.repeat(ego[None, :2], n1, axis=0), False
+    reference_path = as_path(reference_path)
+    if recorded is None:
+        rec, rec_valid = np.repeat(ego[None, :2], n1, axis=0), False
     else:
-        sl2015_arr, sl2015_valid = _array("sl2015", sl2015, (n1, 2)), True
+        rec, rec_valid = as_array("recorded", recorded, (n1, 2)), True
 
     half = lane_width / 2
     d_lower = lane_centers.min() - half + ego_size[1] / 2
@@ -217,8 +219,8 @@ def make_scenario(
         limits=limits,
         task=jnp.int32(task),
         reference_path=reference_path,
-        sl2015=f32(sl2015_arr),
-        sl2015_valid=jnp.asarray(sl2015_valid),
+        recorded=f32(rec),
+        recorded_valid=jnp.asarray(rec_valid),
         dt=f32(dt),
         instantaneous=jnp.asarray(bool(instantaneous)),
         meta=tuple(sorted((meta or {}).items())),
@@ -253,169 +255,3 @@ def index(batch: Scenario, i: int) -> Scenario:
     one = jax.tree.map(lambda x: x[i], batch.replace(meta=()))
     items = dict(batch.meta).get("items")
     return one.replace(meta=items[i] if items is not None else ())
-
-
-@functools.lru_cache(maxsize=8)
-def _predict_jit(predictor, horizon: int, dt: float):
-    """A predictor, the lateral shift and ``predict.speeds``, jitted for fixed shapes."""
-
-    def go(sd, speed, accel, lateral_speed, lateral_hold, lane_centers, lane_valid):
-        pred = predictor(sd, speed, accel, horizon, dt)
-        a = sd.shape[0]
-        if pred.shape != (horizon + 1, a, 2):  # shapes are static: raised while tracing
-            name = getattr(predictor, "__name__", "predictor")
-            raise ValueError(
-                f"predictor {name} returned shape {pred.shape} for {a} actors; it must "
-                f"return ({horizon + 1}, {a}, 2) = (horizon + 1, actors, (s, d))"
-            )
-        shift = predict.lateral_shift(
-            lateral_speed, horizon, dt, lateral_hold, sd[:, 1], lane_centers, lane_valid
-        )
-        pred = pred.at[..., 1].add(shift)
-        return pred, predict.speeds(pred, dt)
-
-    return jax.jit(go)
-
-
-def road(
-    lane_centers: Sequence[float] = (-3.2, 0.0, 3.2),
-    lane_width: float = 3.2,
-    *,
-    reference_path: frenet.ReferencePath | np.ndarray | None = None,
-    limits: Limits | None = None,
-    ego_size: Sequence[float] = DEFAULT_CAR_SIZE,
-    task: str | int = "DTT",
-    horizon: int = 50,
-    dt: float = 0.1,
-    instantaneous: bool = True,
-    max_actors: int = DEFAULT_MAX_ACTORS,
-    max_lanes: int = DEFAULT_MAX_LANES,
-    meta: Mapping[str, Any] | None = None,
-) -> Scenario:
-    """The template of a live world's scenes (``scene_at``): its road, limits,
-    padding, horizon and what its speeds mean, with no actors and the ego at
-    rest at the path's start on the first lane (``scene_at`` replaces both).
-
-    Args: as ``make_scenario``'s.
-    """
-    path = _path(reference_path)
-    s = np.asarray(path.s)[np.asarray(path.valid)]
-    centres = _array("lane_centers", lane_centers)
-    return make_scenario(
-        [float(s.min()), float(centres.ravel()[0]) if centres.size else 0.0, 0.0, 0.0],
-        ego_size=ego_size,
-        lane_centers=lane_centers,
-        lane_width=lane_width,
-        limits=limits,
-        task=task,
-        reference_path=path,
-        horizon=horizon,
-        dt=dt,
-        instantaneous=instantaneous,
-        max_actors=max_actors,
-        max_lanes=max_lanes,
-        meta=meta,
-    )
-
-
-def _on_path(template: Scenario, s: float) -> None:
-    """A ValueError unless the ego's ``s`` [m] lies on the template's path."""
-    path = template.reference_path
-    arc = np.asarray(path.s)[np.asarray(path.valid)]
-    if not arc.min() <= s <= arc.max():
-        raise ValueError(
-            f"ego s={s:.6g} m lies outside the template's reference path [{arc.min():.6g}, "
-            f"{arc.max():.6g}] m: extend the path (road(reference_path=...)) or keep the ego on it"
-        )
-
-
-def scene_at(
-    template: Scenario,
-    ego: Sequence[float],
-    ego_accel: Sequence[float],
-    sd: Any,
-    speed: Any,
-    accel: Any = None,
-    size: Any = None,
-    predictor: predict.Predictor = predict.held_acceleration(predict.ACCEL_HOLD),
-    lateral_speed: Any = None,
-    lateral_hold: float = predict.LATERAL_HOLD,
-) -> Scenario:
-    """The planner's scene from a world's state now (for a live simulator).
-
-    Keeps the ``template``'s road, limits, padding and horizon (its
-    ``actors``' N); puts the ego at ``ego`` (4,) (s, d, v_s, v_d) [m, m/s]
-    with ``ego_accel`` (2,) [m/s^2], and the ``template.max_actors`` actors
-    nearest the ego along s (the others are dropped), predicted over the
-    horizon by ``predictor`` (``predict``), their lateral speeds held for
-    ``lateral_hold`` seconds into the lane they head for
-    (``predict.lateral_shift``). The defaults are the closed loop's: the
-    measured acceleration held for ``predict.ACCEL_HOLD`` s and the lateral
-    speed for ``predict.LATERAL_HOLD`` s. A slightly negative ego speed (a
-    stopped plan's float round-off) is clamped to 0. The ego's speed means
-    what the template's does (``Scenario.instantaneous``; ``road``).
-
-    Args:
-      template: the road (``road``, or any scenario of it).
-      sd: (n, 2) actors' centres (s, d) [m]; speed: (n,) and accel: (n,)
-        along the path [m/s, m/s^2] (None: 0, as for constant velocity);
-        size: (n, 2) (length, width) [m] (None: 4.5 x 1.8 m each);
-      lateral_speed: (n,) d_dot [m/s] (None: 0); lateral_hold: [s] >= 0.
-
-    Raises:
-      ValueError: an input of the wrong shape or not finite (named), an ego
-        off the template's reference path, or a predictor that returns
-        another shape than (N+1, n, 2).
-    """
-    ego = _array("ego", ego, (4,))
-    ego_accel = _array("ego_accel", ego_accel, (2,))
-    sd = _array("sd", sd)
-    sd = sd.reshape(0, 2) if sd.size == 0 else sd
-    if sd.ndim != 2 or sd.shape[1] != 2:
-        raise ValueError(f"sd has shape {sd.shape}, expected (n, 2) actor centres (s, d)")
-    n_all = sd.shape[0]
-    accel = np.zeros(n_all) if accel is None else accel
-    size = np.tile(np.float64(DEFAULT_CAR_SIZE), (n_all, 1)) if size is None else size
-    size = _array("size", size)
-    size = size.reshape(0, 2) if size.size == 0 else size
-    speed, accel = _array("speed", speed, (n_all,)), _array("accel", accel, (n_all,))
-    lateral = np.zeros(n_all) if lateral_speed is None else lateral_speed
-    lateral = _array("lateral_speed", lateral, (n_all,))
-    lateral_hold = predict.check_lateral_hold(lateral_hold)
-    if size.shape != (n_all, 2):
-        raise ValueError(f"size has shape {size.shape}, expected ({n_all}, 2) (length, width)")
-    named = (("ego", ego), ("ego_accel", ego_accel), ("sd", sd), ("speed", speed))
-    for name, x in (*named, ("lateral_speed", lateral)):
-        if not np.all(np.isfinite(x)):
-            raise ValueError(f"{name} is not finite: {x}")
-    _on_path(template, float(ego[0]))
-    a, n = template.max_actors, template.horizon
-    dt = float(template.dt)
-    keep = np.argsort(np.abs(sd[:, 0] - ego[0]), kind="stable")[:a]
-    m = len(keep)
-    pad = lambda x: np.concatenate([x[keep], np.zeros((a - m,) + x.shape[1:])])  # noqa: E731
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    pred, pred_speed = _predict_jit(predictor, n, dt)(
-        f32(pad(sd)),
-        f32(pad(speed)),
-        f32(np.nan_to_num(pad(accel))),
-        f32(pad(lateral)),
-        f32(lateral_hold),
-        template.lane_centers,
-        template.lane_valid,
-    )
-    valid = np.zeros((n + 1, a), bool)
-    valid[:, :m] = True
-    sizes = np.tile(np.float32(DEFAULT_CAR_SIZE), (a, 1))
-    sizes[:m] = size[keep]
-    return template.replace(
-        ego=f32([ego[0], ego[1], max(ego[2], 0.0), ego[3]]),
-        ego_accel=f32(ego_accel),
-        actors=pred,
-        actor_speed=pred_speed,
-        actor_valid=jnp.asarray(valid),
-        actor_size=f32(sizes),
-        sl2015=f32(np.repeat(ego[None, :2], n + 1, 0)),
-        sl2015_valid=jnp.asarray(False),
-        meta=(),
-    )

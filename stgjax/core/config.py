@@ -25,26 +25,9 @@ import dataclasses
 import numbers
 from typing import Any, Literal
 
-import jax
 import numpy as np
 
-
-def _concrete(value: Any) -> np.ndarray | None:
-    """``value`` as a numpy array, or None for a tracer (checked where concrete)."""
-    if isinstance(value, jax.core.Tracer):
-        return None
-    return np.asarray(value, dtype=np.float64)
-
-
-def _positive(obj: Any, name: str, minimum: float | None = None) -> None:
-    value = getattr(obj, name)
-    x = _concrete(value)
-    if x is None:
-        return
-    ok = np.all(np.isfinite(x)) and np.all(x >= minimum if minimum is not None else x > 0)
-    if not ok:
-        bound = f">= {minimum}" if minimum is not None else "> 0"
-        raise ValueError(f"{type(obj).__name__}.{name}={value} must be {bound}")
+from stgjax.core import fields
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,11 +60,11 @@ class ModelConfig:
     logit_norm: float | None = 3.0
 
     def __post_init__(self):
-        _positive(self, "n_virtual", minimum=2)
-        _positive(self, "width")
-        _positive(self, "heads")
-        _positive(self, "layers")
-        _positive(self, "mlp_hidden")
+        fields.positive(self, "n_virtual", minimum=2)
+        fields.positive(self, "width")
+        fields.positive(self, "heads")
+        fields.positive(self, "layers")
+        fields.positive(self, "mlp_hidden")
         if self.width % self.heads:
             raise ValueError(
                 f"ModelConfig.width={self.width} must be divisible by heads={self.heads}"
@@ -90,8 +73,7 @@ class ModelConfig:
             np.isfinite(self.logit_norm) and self.logit_norm > 0
         ):
             raise ValueError(f"ModelConfig.logit_norm={self.logit_norm} must be > 0 or None")
-        if self.attention not in ("dense", "segment"):
-            raise ValueError(f"ModelConfig.attention={self.attention!r}: use 'dense' or 'segment'")
+        fields.choice(self, "attention", ("dense", "segment"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,8 +103,8 @@ class PotentialConfig:
 
     def __post_init__(self):
         for name in ("b1", "b2", "b3", "b4", "eps1", "c1", "c2", "eps2", "speed_floor"):
-            _positive(self, name)
-        c2, eps2 = _concrete(self.c2), _concrete(self.eps2)
+            fields.positive(self, name)
+        c2, eps2 = fields.concrete(self.c2), fields.concrete(self.eps2)
         if c2 is not None and eps2 is not None and np.any(c2 <= eps2):
             raise ValueError(
                 f"PotentialConfig.c2={self.c2} must exceed eps2={self.eps2}: otherwise U_v "
@@ -167,10 +149,9 @@ class OptimiserConfig:
         package, ``start.SHIPPED``); its ``ModelConfig`` must be the
         planner's (``start.WeightsError`` otherwise).
       iters: K, the most Adam steps of an attempt inside the jitted plan.
-        The defaults (K = 10 with the patience of 10, so no early stop
-        within K; two starts: the trained start and the neutral plan) refine
-        the trained start in 20 steps per plan; chosen on SUMO seed 303
-        (``benchmarks/RESULTS.md``, "The amortised start").
+        The defaults (K = 10, patience 10, two starts: the trained start and
+        the neutral plan) refine the trained start in 20 steps per plan
+        (how they were chosen: ``docs/design.md``).
       learning_rate: Adam step size.
       clip_norm: global gradient-norm clip applied before Adam.
       restarts: while no plan is feasible, optimise again from random weights
@@ -178,7 +159,7 @@ class OptimiserConfig:
         times.
       starts: initialisations always optimised, the best plan kept: (1) the
         first start (``start``; with ``pull > 0`` the neutral plan pulled
-        toward MFP's), (2) the neutral plan (``planner.neutral``), (3 on)
+        toward MFP's), (2) the neutral plan (``optimise.neutral``), (3 on)
         random weights from ``fold_in(key(start_seed), r)``, not from the
         caller's key.
       start_seed: the seed of the random starts' weights (default 0).
@@ -187,7 +168,7 @@ class OptimiserConfig:
         distance [m^2] summed over the horizon between the rollout and the
         best MFP candidate (``baselines.mfp``), judged on the plain
         objective. Default 0: no MFP in the program (the claim is STG
-        against MFP). Measured in ``benchmarks/RESULTS.md``.
+        against MFP).
       pull_steps: the steps over which the pull fades (default 25); the
         early stop waits for them.
       pull_grid: the MFP candidate grid of that start (``MFPConfig``; MFP's
@@ -212,26 +193,10 @@ class OptimiserConfig:
     tol: float = 1e-3
 
     def __post_init__(self):
-        for name, least in (("iters", 1), ("patience", 1), ("pull_steps", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < least:
-                raise ValueError(f"OptimiserConfig.{name}={value!r} must be an int >= {least}")
-        if (
-            isinstance(self.starts, bool)
-            or not isinstance(self.starts, numbers.Integral)
-            or self.starts < 1
-        ):
-            raise ValueError(f"OptimiserConfig.starts={self.starts!r} must be an int >= 1")
-        if (
-            isinstance(self.start_seed, bool)
-            or not isinstance(self.start_seed, numbers.Integral)
-            or not 0 <= self.start_seed < 2**32
-        ):
-            raise ValueError(
-                f"OptimiserConfig.start_seed={self.start_seed!r} must be an int in [0, 2**32)"
-            )
-        if not isinstance(self.restarts, int) or self.restarts < 0:
-            raise ValueError(f"OptimiserConfig.restarts={self.restarts} must be an int >= 0")
+        for name, least in (("iters", 1), ("patience", 1), ("pull_steps", 1), ("starts", 1)):
+            fields.integer(self, name, least)
+        fields.integer(self, "restarts", 0)
+        fields.integer(self, "start_seed", 0, below=2**32)
         if self.start not in ("trained", "random"):
             raise ValueError(
                 f"OptimiserConfig.start={self.start!r}: use 'trained' (the shipped weights) "
@@ -246,12 +211,12 @@ class OptimiserConfig:
                 f"OptimiserConfig.pull_grid must be a stgjax.baselines.MFPConfig, got "
                 f"{type(self.pull_grid).__name__}"
             )
-        _positive(self, "learning_rate")
-        _positive(self, "clip_norm")
-        _positive(self, "tol", minimum=0.0)
+        fields.positive(self, "learning_rate")
+        fields.positive(self, "clip_norm")
+        fields.positive(self, "tol", minimum=0.0)
         if isinstance(self.pull, bool) or not isinstance(self.pull, numbers.Real):
             raise ValueError(f"OptimiserConfig.pull={self.pull!r} must be a float >= 0")
-        _positive(self, "pull", minimum=0.0)
+        fields.positive(self, "pull", minimum=0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -275,7 +240,7 @@ class Tolerance:
 
     def __post_init__(self):
         for name in ("speed", "accel", "road", "gap"):
-            _positive(self, name, minimum=0.0)  # NaN would switch a check off
+            fields.positive(self, name, minimum=0.0)  # NaN would switch a check off
 
 
 @dataclasses.dataclass(frozen=True)
@@ -291,8 +256,7 @@ class PlannerConfig:
       jerk_max: a hard comfort jerk bound on the kinematic windows [m/s^3],
         doubled while an actor is inside the safety gap; None (default) for no
         bound: a bound that keeps plans comfortable also forbids a lane change or
-        a firm brake within the horizon, so the comfort term is used instead
-        (measured in ``benchmarks/RESULTS.md``).
+        a firm brake within the horizon, so the comfort term is used instead.
       comfort: weight of the comfort term added to U_total in the planner's
         objective, ``comfort * sum_k |J_k|^2`` [s^6/m^2] (the jerk J by finite
         differences from the initial acceleration); 0 for the paper's loss alone.
@@ -304,16 +268,13 @@ class PlannerConfig:
         centre added to the objective, ``lane_weight * sum_k min_l (d_k -
         c_l)^2`` [1/m^2]: the ego keeps a lane and changes lanes as a
         decision, instead of riding where U_lat pushes it. FSPS ignores it
-        (``path_weight``). Default 0.5, the FSPS path's weight: of 0, 0.05,
-        0.2, 0.5 and 1 on SUMO seed 21 (``benchmarks/optimiser.py --study
-        lane``), the smallest that keeps the plans' median mean offset under
-        0.1 m without raising the median U_total.
+        (``path_weight``). Default 0.5, the FSPS path's weight
+        (``docs/design.md``).
       edge_weight: in DTT, the weight of the offset beyond the outermost
         lane centres, toward a road edge, added on top of ``lane_weight``:
         ``edge_weight * sum_k e_k^2`` [1/m^2]. No lane lies there to change
-        into, yet a car alongside pushes the ego there through U_lat, whose
-        slope 2 b1 / (|dd| + 1)^3 at a lane's width outweighs the lane term's
-        at a few tenths of a metre. Default 2.0 (README, "Lane keeping").
+        into, yet a car alongside pushes the ego there through U_lat.
+        Default 2.0 (``docs/design.md``).
       safety: the safe distance to a lead (``stgjax.core.safety``): ``"rss"``
         (default: the RSS distance with a response time and braking margins)
         or ``"paper"`` (Routine 1's constant s_safe).
@@ -328,9 +289,9 @@ class PlannerConfig:
       safety_margin: [m] the planner's Routine 1 sees every gap (to the lead
         and to the follower) this much shorter, so its plans keep the margin
         beyond the safe distance; the feasibility test and the scores keep
-        the plain distance. 0 (default): the rule as it is; the closed-loop
-        benchmarks plan with 1 m (``--safety-margin``, tuned on SUMO seed 5:
-        README), where the prediction is not the actors' future.
+        the plain distance. 0 (default): the rule as it is; the closed loop
+        plans with 1 m (``control.closed_loop_config``), where the
+        prediction is not the actors' future.
       model, potential, optimiser, tolerance: nested settings.
     """
 
@@ -354,7 +315,7 @@ class PlannerConfig:
     def __post_init__(self):
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, numbers.Integral):
             raise ValueError(f"PlannerConfig.horizon={self.horizon!r} must be an int (steps)")
-        _positive(self, "horizon")
+        fields.positive(self, "horizon")
         for name, kind in (
             ("model", ModelConfig),
             ("potential", PotentialConfig),
@@ -367,26 +328,17 @@ class PlannerConfig:
                 )
         if not (np.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"PlannerConfig.dt={self.dt} must be a positive time step in s")
-        _positive(self, "comfort", minimum=0.0)
-        _positive(self, "path_weight", minimum=0.0)
-        _positive(self, "lane_weight", minimum=0.0)
-        _positive(self, "edge_weight", minimum=0.0)
-        if not (np.isfinite(self.road_margin) and self.road_margin >= 0):
-            raise ValueError(f"PlannerConfig.road_margin={self.road_margin} must be >= 0 m")
+        for name in ("comfort", "path_weight", "lane_weight", "edge_weight", "road_margin"):
+            fields.positive(self, name, minimum=0.0)
+        fields.positive(self, "safety_margin", minimum=0.0)
         if self.heading_max is not None and not (0 < self.heading_max < np.pi / 2):
             raise ValueError(
                 f"PlannerConfig.heading_max={self.heading_max} must be in (0, pi/2) rad or None"
             )
         if self.jerk_max is not None and not (np.isfinite(self.jerk_max) and self.jerk_max > 0):
             raise ValueError(f"PlannerConfig.jerk_max={self.jerk_max} must be > 0 m/s^3 or None")
-        if not (np.isfinite(self.safety_margin) and self.safety_margin >= 0):
-            raise ValueError(f"PlannerConfig.safety_margin={self.safety_margin} must be >= 0 m")
-        if self.safety not in ("rss", "paper"):
-            raise ValueError(f"PlannerConfig.safety={self.safety!r}: use 'rss' or 'paper'")
-        if self.virtual_nodes not in ("kinematic", "paper"):
-            raise ValueError(
-                f"PlannerConfig.virtual_nodes={self.virtual_nodes!r}: use 'kinematic' or 'paper'"
-            )
+        fields.choice(self, "safety", ("rss", "paper"))
+        fields.choice(self, "virtual_nodes", ("kinematic", "paper"))
 
     def replace(self, **changes: Any) -> PlannerConfig:
         """A copy with top-level fields changed; ``iters=`` sets the optimiser's K."""
@@ -415,8 +367,8 @@ class PlannerConfig:
             if "." in k:
                 outer, inner = k.split(".")
                 nested.setdefault(outer, {})[inner] = v
-        for outer, fields in nested.items():
-            top[outer] = dataclasses.replace(getattr(self, outer), **fields)
+        for outer, given in nested.items():
+            top[outer] = dataclasses.replace(getattr(self, outer), **given)
         return dataclasses.replace(self, **top)
 
 
@@ -440,6 +392,3 @@ def _get(cfg: PlannerConfig, name: str) -> Any:
 
 
 _DEFAULT = PlannerConfig()
-
-
-# --------------------------------------------------------------------------- pytrees

@@ -38,7 +38,7 @@ case needs, at least the comfort ``a_max_long`` and at most the emergency
 ``limits.a_brake``.
 
 Not for: planning itself (``planner``), or building a scene from a world's
-state (``builders.scene_at``).
+state (``scenes.scene_at``).
 """
 
 from __future__ import annotations
@@ -77,8 +77,8 @@ def closed_loop_config(**changes: Any) -> PlannerConfig:
     return PlannerConfig(safety_margin=CLOSED_LOOP_MARGIN).replace(**changes)
 
 
-_critical_jit = jax.jit(failsafe.critical)
-_fail_safe_jit = jax.jit(failsafe.fail_safe, static_argnums=(1, 2))
+critical_jit = jax.jit(failsafe.critical)
+fail_safe_jit = jax.jit(failsafe.fail_safe, static_argnums=(1, 2))
 _feasible_jit = jax.jit(metrics.is_feasible, static_argnums=2)
 
 
@@ -235,8 +235,8 @@ class Controller:
         t0 = time.perf_counter()
         start = (scene.ego, scene.ego_accel)
         state = state.replace(instantaneous=bool(scene.instantaneous))
-        if bool(_critical_jit(scene)):
-            positions = _fail_safe_jit(scene, cfg.horizon, cfg.dt)
+        if bool(critical_jit(scene)):
+            positions = fail_safe_jit(scene, cfg.horizon, cfg.dt)
             state = state.replace(plan=positions, start=start[0], start_accel=start[1])
             state = state.replace(age=0, failsafe=True, attention=_no_attention(scene, cfg))
             decision = dict(decided=True, failsafe=True, critical=True)
@@ -285,7 +285,7 @@ class Controller:
         2-core CPU, less from JAX's persistent cache)."""
         t0 = time.perf_counter()
         state, _ = self.step(self.init(key), template)
-        _fail_safe_jit(template, self.cfg.horizon, self.cfg.dt).block_until_ready()
+        fail_safe_jit(template, self.cfg.horizon, self.cfg.dt).block_until_ready()
         jax.block_until_ready(state.plan)
         return time.perf_counter() - t0
 

@@ -70,7 +70,7 @@ def shift(scenario: Scenario) -> tuple[Scenario, jax.Array]:
         actor_speed=scenario.actor_speed[:, order],
         actor_valid=scenario.actor_valid[:, order],
         actor_size=scenario.actor_size[order],
-        sl2015=scenario.sl2015.at[:, 0].add(-s0),
+        recorded=scenario.recorded.at[:, 0].add(-s0),
     )
     return shifted, s0
 

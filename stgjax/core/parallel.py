@@ -25,7 +25,7 @@ from stgjax.core.types import Plan, Scenario
 
 
 @functools.lru_cache(maxsize=32)
-def _batched(cfg: PlannerConfig, devices: tuple, mode: Mode):
+def batched(cfg: PlannerConfig, devices: tuple, mode: Mode):
     """The jitted batch planner on ``devices`` (a 1-D mesh):
     (batch, key data, per-scenario numbers) -> Plan; ``cfg`` is static."""
 
@@ -110,8 +110,8 @@ def prepare(
         if not 1 <= n_dev <= len(local):
             raise ValueError(f"devices={devices}: this host has {len(local)} local devices")
         n_dev = min(n_dev, n)
-        fn = _batched(static, tuple(local[:n_dev]), mode)
-        args = (_pad(batch, n, n_dev), data, _pad(numbers, n, n_dev))
+        fn = batched(static, tuple(local[:n_dev]), mode)
+        args = (pad(batch, n, n_dev), data, pad(numbers, n, n_dev))
         return fn, args, lambda out: jax.tree.map(lambda x: x[:n], out)
     if devices is not None:
         raise ValueError(
@@ -120,8 +120,8 @@ def prepare(
         )
     every = tuple(jax.devices())  # every process's, in the same order everywhere
     mesh = Mesh(np.asarray(every), ("batch",))
-    host = jax.tree.map(np.asarray, _pad(batch, n, len(every)))
-    host_numbers = jax.tree.map(np.asarray, _pad(numbers, n, len(every)))
+    host = jax.tree.map(np.asarray, pad(batch, n, len(every)))
+    host_numbers = jax.tree.map(np.asarray, pad(numbers, n, len(every)))
 
     def place(x: np.ndarray, spec: PartitionSpec) -> jax.Array:
         return jax.make_array_from_callback(x.shape, NamedSharding(mesh, spec), lambda i: x[i])
@@ -136,10 +136,10 @@ def prepare(
         out = multihost_utils.process_allgather(out, tiled=True)
         return jax.tree.map(lambda x: jnp.asarray(x[:n]), out)
 
-    return _batched(static, every, mode), args, finish
+    return batched(static, every, mode), args, finish
 
 
-def _pad(batch: Any, n: int, n_dev: int) -> Any:
+def pad(batch: Any, n: int, n_dev: int) -> Any:
     """Repeats the last entry of every leaf so that ``n_dev`` divides the batch."""
     pad = (-n) % n_dev
     if not pad:

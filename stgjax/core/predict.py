@@ -21,7 +21,7 @@ to check a plan against in one ``vmap``.
 Lateral motion is one rule for every predictor (``lateral_shift``): an actor
 keeps its measured lateral speed for ``hold`` seconds (``LATERAL_HOLD`` in
 closed loop), then its d, and a lane change ends at the centre of the lane it
-heads for; ``builders.scene_at`` adds it to the predictor's output. A car
+heads for; ``scenes.scene_at`` adds it to the predictor's output. A car
 that has started a lane change into the ego's path is then in it within the
 horizon, not only once its body overlaps the ego's, and one that changes
 into the lane beside the ego is not predicted through it.

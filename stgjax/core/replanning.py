@@ -19,15 +19,16 @@ import jax.numpy as jnp
 
 from stgjax.core import checks
 from stgjax.core.config import PlannerConfig
-from stgjax.core.planner import Warm, _init, _optimise, plan_scenario, split
+from stgjax.core.optimise import init_params, optimise
+from stgjax.core.planner import Warm, plan_scenario, split
 from stgjax.core.types import Plan, Scenario
 
 
 def _optimise_numbers(params, opt_state, scenario, numbers, cfg, differentiable):
-    return _optimise(params, opt_state, scenario, cfg.with_numbers(numbers), differentiable)
+    return optimise(params, opt_state, scenario, cfg.with_numbers(numbers), differentiable)
 
 
-_optimise_jit = jax.jit(_optimise_numbers, static_argnames=("cfg", "differentiable"))
+optimise_jit = jax.jit(_optimise_numbers, static_argnames=("cfg", "differentiable"))
 
 
 def _shapes(tree: Any) -> Any:
@@ -41,7 +42,7 @@ def _warm_start_shapes(static: PlannerConfig, layout: tuple, scene: Scenario) ->
     """The (params, opt_state) shapes ``init`` makes, once per config and padding."""
     if (static, layout) not in _WARM_START_SHAPES:
         _WARM_START_SHAPES[static, layout] = jax.eval_shape(
-            lambda sc, k: _init(sc, static, k), scene, jax.random.key(0)
+            lambda sc, k: init_params(sc, static, k), scene, jax.random.key(0)
         )
     return _WARM_START_SHAPES[static, layout]
 
@@ -104,13 +105,13 @@ def replan(
     check_warm_start(scenario, cfg, params, opt_state)
     static, traced = split(cfg)
     numbers = cfg.numbers() if traced else {}
-    return _optimise_jit(
+    return optimise_jit(
         params, opt_state, scenario.replace(meta=()), numbers, static, differentiable
     )
 
 
 @functools.lru_cache(maxsize=32)
-def _warm_program(static: PlannerConfig):
+def warm_program(static: PlannerConfig):
     def one(scenario, data, numbers, warm):
         cfg = static.with_numbers(numbers) if numbers else static
         return plan_scenario(scenario, cfg, jax.random.wrap_key_data(data), warm)
@@ -164,5 +165,5 @@ def plan_warm(
         warm = Warm(params, opt_state, jnp.bool_(True), jnp.int32(iters))
     static, traced = split(cfg)
     numbers = cfg.numbers() if traced else {}
-    run = _warm_program(static)
+    run = warm_program(static)
     return run(scenario.replace(meta=()), checks.key_data(key), numbers, warm)

@@ -11,7 +11,7 @@ refine it, and the start is the same for every call.
 A file holds M networks (their variables stacked on a leading axis),
 trained together as multiple choice (``stgjax.train``: each scenario's loss
 is that of its best network), so that they learn different manoeuvres; the
-planner rolls each out once and refines the best (``planner._start``).
+planner rolls each out once and refines the best (``optimise.attempt_start``).
 
 The network's parameters depend on ``ModelConfig`` alone (actors are
 sum-pooled, the virtual nodes are ``n_virtual`` per direction), not on a

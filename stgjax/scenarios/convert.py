@@ -136,8 +136,8 @@ def assemble(arrays: dict[str, np.ndarray], metas: list[dict], task: int = 0):
         limits=limits,
         task=jnp.full((n,), task, jnp.int32),
         reference_path=jax.tree.map(lambda *x: jnp.stack(x), *paths),
-        sl2015=f32(arrays["sl2015"]),
-        sl2015_valid=jnp.ones((n,), bool),
+        recorded=f32(arrays["sl2015"]),
+        recorded_valid=jnp.ones((n,), bool),
         dt=jnp.full((n,), simulate.STEP, jnp.float32),
         # SUMO's Euler update: a reported speed is the mean over the last step
         instantaneous=jnp.zeros((n,), bool),

@@ -232,7 +232,7 @@ def build(
     Returns:
       A ``Scenario`` (no batch axis) with T + 1 = duration / 0.1 + 1 steps,
       ``task`` = FSPS, ``limits.v_rec`` the task's recommended speed, the
-      road one lane around the reference path, ``sl2015`` the ego driven by
+      road one lane around the reference path, ``recorded`` the ego driven by
       SUMO's SL2015 (free to change lanes where SUMO decides; it is not held
       to the path). ``meta`` names the actors in slot order.
     """
@@ -269,7 +269,7 @@ def build(
         limits=types.Limits.create(v_max=networks.SPEED_LIMIT, v_rec=task.v_rec),
         task="FSPS",
         reference_path=path,
-        sl2015=sl2015,
+        recorded=sl2015,
         horizon=actors.shape[0] - 1,
         dt=simulate.STEP,
         instantaneous=False,  # recorded from SUMO: the last step's mean speed

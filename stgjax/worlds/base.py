@@ -17,7 +17,7 @@ from typing import Any, Literal
 import jax.numpy as jnp
 import numpy as np
 
-from stgjax.core import control, safety
+from stgjax.core import control, safety, scenes
 from stgjax.core.config import PlannerConfig
 from stgjax.core.types import Scenario
 
@@ -171,7 +171,7 @@ class LiveWorld(abc.ABC):
     why the run ended), and the scene from its last observation (``scene``).
 
     A subclass sets ``template`` (the road's ``Scenario``), ``predictor``,
-    ``lateral_hold`` (``builders.scene_at``) and ``cfg``, and implements
+    ``lateral_hold`` (``scenes.scene_at``) and ``cfg``, and implements
     ``ended_at(ego) -> bool`` and ``advance``.
     """
 
@@ -219,12 +219,11 @@ class LiveWorld(abc.ABC):
         """``control.World.scene``: the actors of the last observation (their
         acceleration and lateral speed measured over ``ACCEL_WINDOW``),
         predicted; None once ``ended_at(ego)``."""
-        from stgjax.core import builders
 
         if self.ended_at(ego):
             return None
         seen, o, dt = self.observations, self.observations[-1], self.cfg.dt
-        return builders.scene_at(
+        return scenes.scene_at(
             self.template, ego, ego_accel, o.sd, o.along, measured_accel(seen, o, dt), o.size,
             self.predictor, lateral_speed=measured_lateral(seen, o, dt),
             lateral_hold=self.lateral_hold,

@@ -73,7 +73,7 @@ def _y_middle(env: Any) -> float:
 
 def template(env: Any, cfg: PlannerConfig) -> Scenario:
     """The scene template of the env's road: its lanes, car size, limits and
-    the middle lane as the reference path (``builders.scene_at`` fills it)."""
+    the middle lane as the reference path (``scenes.scene_at`` fills it)."""
     y0 = _y_middle(env)
     centres = sorted(float(lane.start[1]) - y0 for lane in env.road.network.lanes_list())
     ego = env.vehicle

@@ -53,7 +53,7 @@ def window(task: Scenario, k0: int, state: jax.Array, accel: jax.Array, horizon:
         actors=task.actors[sl],
         actor_speed=task.actor_speed[sl],
         actor_valid=task.actor_valid[sl],
-        sl2015=task.sl2015[sl],
+        recorded=task.recorded[sl],
         meta=(),
     )
 
