@@ -19,6 +19,10 @@ Not for: planning (``stgjax.plan``); the online optimisation (``planner``).
 
 from __future__ import annotations
 
+from stgjax import extras
+
+extras.need("sumo", "python -m stgjax.train (it trains on SUMO scenarios)")
+
 import argparse
 import dataclasses
 import json

@@ -8,6 +8,10 @@ leaves matplotlib's backend alone, so figures show in notebooks and with
 
 from __future__ import annotations
 
+from stgjax import extras
+
+extras.need("plot", "stgjax.viz (figures)")
+
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -227,7 +231,7 @@ def animate_run(result: dict, scenario: Scenario, path: str | Path, every: int =
     fail-safe drove), the actors' predictions of that replan (dotted), and
     below it the ego's speed over the run.
 
-    ``result``: one run of ``cosim_bench`` with its ``"trajectory"``.
+    ``result``: one run of ``bench.sumo`` with its ``"trajectory"``.
     """
     import jax.numpy as jnp
     from matplotlib.animation import FuncAnimation, PillowWriter

@@ -63,7 +63,7 @@ def _critical_by_hand(gap, v, v_lead):
 def test_a_lead_braking_between_replans_is_met_at_the_next_step():
     world = LeadBrakes.create(s0=20.0 + LENGTH, at=2)  # 20 m apart
     ctrl = control.Controller(_keep_speed, SMALL, execute=10)
-    trace = control.run(world, ctrl, [0.0, 0.0, 20.0, 0.0], [0.0, 0.0], steps=12)
+    trace = control.loop(world, ctrl, [0.0, 0.0, 20.0, 0.0], [0.0, 0.0], steps=12)
     first = trace.decisions[0]
     assert trace.steps[0] == 0 and first.feasible and not first.failsafe
     # the ego keeps 20 m/s until the first step the hand formula calls critical
@@ -89,7 +89,7 @@ def test_a_lead_braking_between_replans_is_met_at_the_next_step():
 def test_without_a_critical_step_the_controller_replans_every_execute_steps():
     world = LeadBrakes.create(s0=80.0, at=1000)  # the lead never brakes
     ctrl = control.Controller(_keep_speed, SMALL, execute=4)
-    trace = control.run(world, ctrl, [0.0, 0.0, 20.0, 0.0], [0.0, 0.0], steps=10)
+    trace = control.loop(world, ctrl, [0.0, 0.0, 20.0, 0.0], [0.0, 0.0], steps=10)
     assert list(trace.steps) == [0, 4, 8] and not trace.field("failsafe").any()
     targets = np.asarray([c.target for c in trace.commands])
     np.testing.assert_allclose(targets[:, 0], 2.0 * np.arange(1, 11), atol=1e-4)

@@ -39,7 +39,7 @@ def _follower(scenario):
 
 @pytest.mark.slow
 def test_the_ego_follows_the_executed_plan_within_10_cm(batch):
-    r = cosim.run(stgjax.index(batch, 0), "STG", CFG, SHORT)
+    r = cosim.drive(stgjax.index(batch, 0), "STG", CFG, SHORT)
     assert r.positions.shape == r.commanded.shape == (21, 2)
     assert np.abs(r.positions - r.commanded).max() < 0.1
     assert len(r.replans) == 2 and r.cold[0]  # the first plan is from scratch
@@ -47,7 +47,7 @@ def test_the_ego_follows_the_executed_plan_within_10_cm(batch):
 
 @pytest.mark.slow
 def test_the_same_seed_gives_the_same_run(batch):
-    one, two = (cosim.run(stgjax.index(batch, 1), "MFP", CFG, SHORT) for _ in range(2))
+    one, two = (cosim.drive(stgjax.index(batch, 1), "MFP", CFG, SHORT) for _ in range(2))
     np.testing.assert_array_equal(one.positions, two.positions)
     np.testing.assert_array_equal(one.actors, two.actors)
 
@@ -69,7 +69,7 @@ def test_reactive_traffic_differs_from_replay_a_follower_brakes(batch):
         return np.stack([s, np.full_like(s, float(scene.ego[1]))], -1)
 
     cc = dataclasses.replace(SHORT, duration=4.0)
-    r = cosim.run(scenario, brake, CFG, cc)
+    r = cosim.drive(scenario, brake, CFG, cc)
     m = r.actor_ids.index(follower)
     k = 40  # 4 s
     recorded = np.asarray(scenario.actors[k, slot, 0])  # the replay: SUMO without the ego braking
@@ -81,18 +81,18 @@ def test_reactive_traffic_differs_from_replay_a_follower_brakes(batch):
 @pytest.mark.slow
 def test_bad_input_is_named(tmp_path, batch):
     with pytest.raises(ValueError, match="meta lacks"):
-        cosim.run(stgjax.make_scenario([0.0, 0.0, 20.0, 0.0]), "STG", CFG, SHORT)
+        cosim.drive(stgjax.make_scenario([0.0, 0.0, 20.0, 0.0]), "STG", CFG, SHORT)
     one = stgjax.index(batch, 0)
     with pytest.raises(ValueError, match="planner"):
-        cosim.run(one, "PID", CFG, SHORT)
+        cosim.drive(one, "PID", CFG, SHORT)
     with pytest.raises(ValueError, match="lateral_hold=nan"):
-        cosim.run(one, "MFP", CFG, SHORT, lateral_hold=float("nan"))
+        cosim.drive(one, "MFP", CFG, SHORT, lateral_hold=float("nan"))
     with pytest.raises(ValueError, match="CosimConfig.execute"):
         cosim.CosimConfig(execute=0)
     short_net = networks.highway(tmp_path, length=100.0)
     wrong = one.replace(meta=tuple(sorted({**dict(one.meta), "net_file": str(short_net)}.items())))
     with pytest.raises(ValueError, match="drivable"):
-        cosim.run(wrong, "STG", CFG, SHORT)
+        cosim.drive(wrong, "STG", CFG, SHORT)
 
 
 @pytest.mark.slow
@@ -100,7 +100,7 @@ def test_an_ego_id_that_is_not_in_the_simulation_is_named(batch):
     one = stgjax.index(batch, 0)
     wrong = one.replace(meta=tuple(sorted({**dict(one.meta), "ego_id": "nobody"}.items())))
     with pytest.raises(ValueError, match="ego_id='nobody'"):
-        cosim.run(wrong, "MFP", CFG, SHORT)
+        cosim.drive(wrong, "MFP", CFG, SHORT)
 
 
 def test_scores_by_hand():
@@ -143,7 +143,7 @@ def test_scores_by_hand():
 def test_sumo_driving_its_own_ego_replays_the_recording(batch):
     # SL2015 in closed loop is the recorded run: the same seed, nobody else in control
     one = stgjax.index(batch, 2)
-    r = cosim.run(one, "SL2015", CFG, cosim.CosimConfig(duration=5.0))
+    r = cosim.drive(one, "SL2015", CFG, cosim.CosimConfig(duration=5.0))
     np.testing.assert_allclose(r.positions, np.asarray(one.recorded), atol=1e-3)
 
 
@@ -163,7 +163,7 @@ def test_a_scripted_event_makes_a_real_sumo_lead_brake(batch):
     gap, i = min(found)
     scenario = stgjax.index(batch, i)
     event = base.Event(time=0.5, kind="brake", decel=8.0)
-    r = cosim.run(scenario, "SL2015", CFG, cosim.CosimConfig(duration=2.0), events=(event,))
+    r = cosim.drive(scenario, "SL2015", CFG, cosim.CosimConfig(duration=2.0), events=(event,))
     (rec,) = r.events
     assert rec["actor"] is not None and rec["step"] == 5
     m = r.actor_ids.index(rec["actor"])
@@ -180,10 +180,10 @@ def test_a_scripted_event_makes_a_real_sumo_lead_brake(batch):
 def test_a_run_shorter_than_a_step_and_a_bad_predictor_are_named(batch):
     one = stgjax.index(batch, 0)
     with pytest.raises(ValueError, match="shorter than one step"):
-        cosim.run(one, "MFP", CFG, cosim.CosimConfig(duration=0.04))
+        cosim.drive(one, "MFP", CFG, cosim.CosimConfig(duration=0.04))
 
     def flat(sd, speed, accel, horizon, dt):  # (n, 2): no time axis
         return sd
 
     with pytest.raises(ValueError, match="predictor flat returned shape"):
-        cosim.run(one, "MFP", CFG, cosim.CosimConfig(duration=0.5), predictor=flat)
+        cosim.drive(one, "MFP", CFG, cosim.CosimConfig(duration=0.5), predictor=flat)

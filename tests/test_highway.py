@@ -52,7 +52,7 @@ def _with_follower(decel):
     world = highway.HighwayWorld(env, SMALL)
     start = world.observed_ego()
     controller = control.Controller(_speed_profile(decel), SMALL, execute=5)
-    control.run(world, controller, start, np.zeros(2), 40)
+    control.loop(world, controller, start, np.zeros(2), 40)
     return base.pack(controller.name, DT, world, None), world._label(follower)
 
 
@@ -73,8 +73,8 @@ def test_a_follower_brakes_when_the_ego_brakes():
 
 @pytest.mark.slow
 def test_mfp_and_the_simulators_own_driver_are_scored_alike():
-    mfp, sc = highway.run("medium", 1, "MFP", SMALL, duration=3.0, execute=5)
-    idm, _ = highway.run("medium", 1, "IDM", SMALL, duration=3.0)
+    mfp, sc = highway.drive("medium", 1, "MFP", SMALL, duration=3.0, execute=5)
+    idm, _ = highway.drive("medium", 1, "IDM", SMALL, duration=3.0)
     for r in (mfp, idm):
         assert r.positions.shape == (31, 2) and r.ended == "duration"
         m = scores.score(r, sc)
@@ -93,11 +93,11 @@ def test_bad_arguments_are_named():
     with pytest.raises(ValueError, match="density="):
         highway.make_env("rush", 0)
     with pytest.raises(ValueError, match="planner="):
-        highway.run("low", 0, "SL2015", SMALL)
+        highway.drive("low", 0, "SL2015", SMALL)
     with pytest.raises(ValueError, match="shorter than one step"):
-        highway.run("low", 0, "MFP", SMALL, duration=0.01)
+        highway.drive("low", 0, "MFP", SMALL, duration=0.01)
     with pytest.raises(ValueError, match="lateral_hold=-1"):
-        highway.run("low", 0, "MFP", SMALL, lateral_hold=-1.0)
+        highway.drive("low", 0, "MFP", SMALL, lateral_hold=-1.0)
 
 
 def test_bench_arguments_are_named(capsys):
@@ -120,7 +120,7 @@ def test_a_stress_event_makes_highway_envs_lead_brake():
     # ego's lead brakes at 8 m/s^2 to a stop
 
     event = base.Event(time=5.0, kind="brake", decel=8.0, speed=0.0)
-    r, road = highway.run("medium", 0, "IDM", SMALL, duration=7.0, events=(event,))
+    r, road = highway.drive("medium", 0, "IDM", SMALL, duration=7.0, events=(event,))
     (rec,) = r.events
     assert rec["actor"] is not None and rec["step"] == 50
     m = r.actor_ids.index(rec["actor"])

@@ -2,7 +2,7 @@
 
 For each density and each of ``--seeds`` seeds (0, 1, ...) of highway-v0,
 STG, MFP and highway-env's own IDM/MOBIL ego drive ``--duration`` seconds
-(``highway.run``) in worker processes, scored as the SUMO benchmark scores
+(``highway.drive``) in worker processes, scored as the SUMO benchmark scores
 its runs (``scores.score``: collisions, time inside a lead's safe distance, min
 TTC, progress, discomfort, conflicts, fail-safe decisions). Each run's scores
 land in ``OUT/runs/`` as it ends (atomically; a second invocation resumes);
@@ -12,6 +12,10 @@ Needs the ``highway`` extra: ``pip install -e ".[highway]"``.
 """
 
 from __future__ import annotations
+
+from stgjax import extras
+
+extras.need("highway", "python -m stgjax.bench.highway")
 
 import argparse
 import dataclasses
@@ -40,7 +44,7 @@ class Job:
     replan_iters: int
     safety_margin: float = 0.0  # PlannerConfig.safety_margin [m] of STG and MFP
     heading_max: float = 0.0  # PlannerConfig.heading_max [rad] of STG and MFP (0: none)
-    lateral_hold: float = predict.LATERAL_HOLD  # s, the actors' lateral speed held (highway.run)
+    lateral_hold: float = predict.LATERAL_HOLD  # s, the actors' lateral speed held (highway.drive)
     stress: str | None = None  # a ``cli.STRESS`` event, or None
 
     @property
@@ -62,7 +66,7 @@ def _one(job: Job, out: str, keep_trajectory: bool = False) -> dict:
     t0 = time.perf_counter()
     try:
         cfg = cli.loop_config(job.safety_margin, job.heading_max)
-        r, scene = highway.run(
+        r, scene = highway.drive(
             job.density, job.seed, job.planner, cfg, duration=job.duration,
             execute=job.execute, replan_iters=job.replan_iters, lateral_hold=job.lateral_hold,
             events=cli.stress_event(job.stress),

@@ -1,8 +1,8 @@
 """The closed-loop benchmark's report: per density and planner the medians
-of ``runs.score`` (``summarize``), as markdown (``markdown``), and the stress
+of ``base.score`` (``summarize``), as markdown (``markdown``), and the stress
 runs' table (``stress_markdown``).
 
-Not for: running the benchmark (``cosim_bench``).
+Not for: running the benchmark (``bench.sumo``).
 """
 
 from __future__ import annotations

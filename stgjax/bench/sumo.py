@@ -3,7 +3,7 @@
 For each density, the first ``--n`` scenarios of ``scenarios.traffic`` (seed
 ``--seed``, the first ``--pool`` of them) whose ego has road ahead for the whole
 run (``--duration`` seconds at the speed limit, plus a horizon) are driven by
-STG, MFP and SUMO's own SL2015 ego (``cosim.run``), in parallel worker processes (one libsumo per
+STG, MFP and SUMO's own SL2015 ego (``sumo_drive.drive``), in parallel worker processes (one libsumo per
 process). Each run's scores are written to ``OUT/runs/`` as soon as it ends
 (atomically), so a crash loses only its own run and a second invocation
 resumes where the first stopped. Writes ``OUT/closed_loop.json``,
@@ -12,6 +12,10 @@ density.
 """
 
 from __future__ import annotations
+
+from stgjax import extras
+
+extras.need("sumo", "python -m stgjax.bench.sumo")
 
 import argparse
 import dataclasses
@@ -50,7 +54,9 @@ class Job:
     stress: str | None = None  # a ``cli.STRESS`` event, or None
     safety_margin: float = 0.0  # PlannerConfig.safety_margin [m] of every planner
     heading_max: float = 0.0  # PlannerConfig.heading_max [rad] of every planner (0: none)
-    lateral_hold: float = predict.LATERAL_HOLD  # s, the actors' lateral speed held (cosim.run)
+    lateral_hold: float = (
+        predict.LATERAL_HOLD
+    )  # s, the actors' lateral speed held (sumo_drive.drive)
 
     @property
     def name(self) -> str:
@@ -61,8 +67,7 @@ class Job:
 def _one(job: Job, out: str, keep_trajectory: bool) -> dict:
     """Runs one closed-loop job in a worker; its JSON lands in OUT/runs."""
     import stgjax
-    from stgjax.worlds import scores
-    from stgjax.worlds import sumo_drive as cosim
+    from stgjax.worlds import scores, sumo_drive
 
     t0 = time.perf_counter()
     try:
@@ -70,9 +75,9 @@ def _one(job: Job, out: str, keep_trajectory: bool) -> dict:
             job.density, job.n, seed=job.seed, cache_path=job.cache, progress=False
         )
         scenario = stgjax.index(batch, job.index)
-        cc = cosim.CosimConfig(job.duration, job.execute, job.replan_iters)
+        cc = sumo_drive.CosimConfig(job.duration, job.execute, job.replan_iters)
         cfg = cli.loop_config(job.safety_margin, job.heading_max)
-        r = cosim.run(
+        r = sumo_drive.drive(
             scenario, job.planner, cfg, cc, lateral_hold=job.lateral_hold,
             events=cli.stress_event(job.stress),
         )  # fmt: skip

@@ -12,6 +12,10 @@ plans, as in the paper.
 
 from __future__ import annotations
 
+from stgjax import extras
+
+extras.need("sumo", "python -m stgjax.bench")
+
 import argparse
 import dataclasses
 import datetime

@@ -114,6 +114,21 @@ def _road(lane_centers, lane_width, task, max_lanes: int) -> tuple[np.ndarray, f
     return lane_centers, lane_width, task
 
 
+def _check_steps(horizon: Any, dt: Any, instantaneous: Any, max_actors: int) -> None:
+    """``make_scenario``'s horizon, time step, speed meaning and padding."""
+    if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon <= 0:
+        raise ValueError(f"horizon={horizon!r} must be a positive int (steps)")
+    if max_actors < MIN_MAX_ACTORS:
+        raise ValueError(f"max_actors={max_actors} must be >= {MIN_MAX_ACTORS}")
+    if not (isinstance(dt, int | float | np.floating) and np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt={dt} must be a positive time step in s")
+    if not isinstance(instantaneous, bool | np.bool_):
+        raise ValueError(
+            f"instantaneous={instantaneous!r} must be a bool: True for the ego's speed at "
+            "k = 0, False for the mean over the last step (SUMO)"
+        )
+
+
 def make_scenario(
     ego: Sequence[float],
     actors: np.ndarray | None = None,
@@ -150,16 +165,14 @@ def make_scenario(
       actor_valid: (N+1, n) bool; default: all True.
       ego_accel: (2,) initial (s_ddot, d_ddot) [m/s^2]; ego_size: (2,) [m].
       lane_centers: d of every lane centre [m]; the road spans the lanes'
-        outer edges.
-      lane_width: [m].
+        outer edges. lane_width: [m].
       limits: Routine 1 parameters; ``Limits.create()`` by default.
       task: "DTT" / "FSPS" or 0 / 1.
       reference_path: a ``frenet.ReferencePath`` or a (P, 2) Cartesian
         polyline; default a straight line along x through the origin.
       recorded: (N+1, 2) the ego's recorded trajectory (SUMO's SL2015 driver in
         the SUMO scenarios), if there is one.
-      horizon: N.
-      dt: the time step of the arrays [s] (``PlannerConfig.dt`` must match).
+      horizon: N; dt: the arrays' time step [s] (``PlannerConfig.dt``'s).
       instantaneous: True (default) when ``ego``'s speeds are the speeds at
         k = 0, as a vehicle, CommonRoad or highway-env reports them; False
         when they are the mean over the last step, as SUMO reports them
@@ -174,17 +187,7 @@ def make_scenario(
     Raises:
       ValueError: naming the field at fault.
     """
-    if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon <= 0:
-        raise ValueError(f"horizon={horizon!r} must be a positive int (steps)")
-    if max_actors < MIN_MAX_ACTORS:
-        raise ValueError(f"max_actors={max_actors} must be >= {MIN_MAX_ACTORS}")
-    if not (isinstance(dt, int | float | np.floating) and np.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt={dt} must be a positive time step in s")
-    if not isinstance(instantaneous, bool | np.bool_):
-        raise ValueError(
-            f"instantaneous={instantaneous!r} must be a bool: True for the ego's speed at "
-            "k = 0, False for the mean over the last step (SUMO)"
-        )
+    _check_steps(horizon, dt, instantaneous, max_actors)
     n1 = horizon + 1
     ego = as_array("ego", ego, (4,))
     actors, actor_speed, actor_size, actor_valid = _actor_arrays(

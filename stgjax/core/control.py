@@ -4,9 +4,9 @@ fail-safe that brakes in lane when the plan cannot be trusted.
 ``Controller(planner, cfg, execute, replan_iters)`` is stepped once per
 simulation step (``dt``) with the scene of that moment (``step(state,
 scene) -> (state, Command)``); its ``State`` is an explicit pytree, so any
-loop can step it. ``run(world, controller, ...)`` is that loop for any
-``World`` (a replay of a recording, ``closed_loop.drive``; SUMO,
-``cosim.run``; highway-env, ``highway.run``): all three drive through one
+loop can step it. ``loop(world, controller, ...)`` is that loop for any
+``World`` (a replay of a recording, ``replay.drive``; SUMO,
+``sumo_drive.drive``; highway-env, ``highway.drive``): all three drive through one
 implementation.
 
 What a step decides, in order:
@@ -313,7 +313,7 @@ class Controller:
 
 
 class World(Protocol):
-    """A simulator that ``run`` drives, one step of ``dt`` at a time."""
+    """A simulator that ``loop`` drives, one step of ``dt`` at a time."""
 
     def scene(self, ego: np.ndarray, ego_accel: np.ndarray) -> Scenario | None:
         """The planner's scene now, the ego at ``ego`` (4,) [m, m/s] with
@@ -326,7 +326,7 @@ class World(Protocol):
 
 @dataclasses.dataclass(frozen=True)
 class Trace:
-    """What ``run`` commanded (host numpy).
+    """What ``loop`` commanded (host numpy).
 
     Attributes:
       commands: (T,) one ``Command`` per executed step.
@@ -344,7 +344,7 @@ class Trace:
         return np.asarray([getattr(c, name) for c in self.decisions])
 
 
-def run(
+def loop(
     world: World,
     controller: Controller,
     ego: np.ndarray,

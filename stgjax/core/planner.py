@@ -6,7 +6,7 @@ scenario with up to K optax steps inside one jit-compiled function (a
 ``while_loop`` that stops once the objective has converged) and returns the
 best feasible iterate.
 ``plan_scenario`` is that function traceable; ``parallel.plan_batch`` runs it
-over a batch and ``closed_loop.drive`` in receding horizon.
+over a batch and ``replay.drive`` in receding horizon.
 
 "Online" means each scenario's plan is optimised for that scenario: the
 weights start from the trained start (``stgjax.core.start``: networks fitted

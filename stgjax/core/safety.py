@@ -2,7 +2,7 @@
 
 The planner's speed window (``behavior.routine1``), the feasibility test of
 every planner (``metrics``), the closed loop's conflict test and its scores
-(``cosim``) all call these functions, so "inside the safety distance" and
+(``sumo_drive``) all call these functions, so "inside the safety distance" and
 "the lead" mean the same thing wherever they are counted.
 
 **Lead.** An actor ahead of the ego (centre ahead, ``ds > 0``) whose body

@@ -8,6 +8,10 @@ networks built with netconvert), ``convert`` (recordings -> Frenet
 ``describe`` (``inspect``: what the cache holds).
 """
 
+from stgjax import extras
+
+extras.need("sumo", "stgjax.scenarios (SUMO scenarios)")
+
 from stgjax.scenarios import networks
 from stgjax.scenarios.cache import CACHE_VERSION, cache_dir
 from stgjax.scenarios.describe import inspect

@@ -93,7 +93,7 @@ def job(
     sumo_seed: int,
     max_actors: int = DEFAULT_MAX_ACTORS,
 ) -> simulate.Job:
-    """The SUMO run of one chunk (``cosim`` replays it from a scenario's meta)."""
+    """The SUMO run of one chunk (``sumo_drive`` replays it from a scenario's meta)."""
     lo, hi, flow = DENSITIES[density]
     sumo = networks.sumo_binary("sumo")
     return simulate.Job(net, route, flow, lo, hi, CHUNK, sumo_seed, max_actors, sumo)

@@ -1,4 +1,4 @@
-"""A closed-loop run in a live world (SUMO: ``cosim``; highway-env:
+"""A closed-loop run in a live world (SUMO: ``sumo_drive``; highway-env:
 ``highway``): what a world observes each step (``Observation``) and records
 (``LiveWorld``), the run it makes with the controller's decisions (``Run``,
 ``pack``; ``scores.from_arrays`` for any other world's trace), and ``scores``

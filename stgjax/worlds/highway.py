@@ -1,24 +1,28 @@
 """Closed loop in highway-env (the gymnasium highway simulator with IDM/MOBIL
-traffic): a ``control.World`` of its road (``HighwayWorld``) and ``run``.
+traffic): a ``control.World`` of its road (``HighwayWorld``) and ``drive``.
 
 An optional extra: ``pip install -e ".[highway]"``. The simulator's
 ``highway-v0`` road is a straight multi-lane highway along x (4 m lanes,
 5 x 2 m cars, 10 km long); its other vehicles are IDM drivers that change
 lanes with MOBIL, and they see the ego (they brake behind it, they let it
-in). ``run`` steps the road at 10 Hz (``simulation_frequency``), moves the
+in). ``drive`` steps the road at 10 Hz (``simulation_frequency``), moves the
 ego to the controller's commanded position every step (position, heading,
-speed: the way ``cosim`` moves SUMO's ego), and records what it observed
+speed: the way ``sumo_drive`` moves SUMO's ego), and records what it observed
 (``base.LiveWorld``), so that ``scores.score`` scores it as it scores SUMO base.
 Planners: ``"STG"``, ``"MFP"``, ``"IDM"`` (highway-env's own IDM/MOBIL
 driver drives the ego: the reference), or a function ``Scenario -> (N+1, 2)``.
 
 The Frenet frame is that of the middle lane: s = x, d = y - y_middle (the
 road is straight; ``frenet.to_frenet`` gives the same, tested). The ego moves
+from stgjax import extras
+
+extras.need("highway", "stgjax.worlds.highway (the highway-env closed loop)")
+
 from commanded position to commanded position at the step's mean velocity,
 so its scenes' speeds are step means (``Scenario.instantaneous`` False), as
 SUMO's.
 
-Not for: SUMO (``cosim``).
+Not for: SUMO (``sumo_drive``).
 """
 
 from __future__ import annotations
@@ -98,7 +102,7 @@ class _Stress:
     next lane cutting in) applied to highway-env's vehicles, and what each
     met: the step it engaged, the gap and speeds then, and whether braking at
     the emergency ``limits.a_brake`` from then avoids a collision (as SUMO's
-    ``sumo_world``)."""
+    ``worlds.sumo``)."""
 
     def __init__(self, events, template: Scenario, dt: float):
         self.events, self.dt = tuple(events), dt
@@ -241,7 +245,7 @@ class HighwayWorld(base.LiveWorld):
         return not crashed
 
 
-def run(
+def drive(
     density: str,
     seed: int,
     planner: str | Callable[[Scenario], Any] = "STG",
@@ -260,7 +264,7 @@ def run(
     Returns:
       (the ``base.Run``, the road's scene template, what ``scores.score`` needs).
 
-    ``predictor`` and ``lateral_hold`` predict the actors (``cosim.run``);
+    ``predictor`` and ``lateral_hold`` predict the actors (``sumo_drive.drive``);
     ``cfg`` defaults to ``control.closed_loop_config()``; ``events``
     (``base.Event``) script a stress run's lead braking or cut-in.
 
@@ -282,5 +286,5 @@ def run(
         return base.pack("IDM", cfg.dt, world, None), world.template
     controller = control.Controller(planner, cfg, execute, replan_iters)
     world = HighwayWorld(env, cfg, predictor, lateral_hold=lateral_hold, events=events)
-    trace = control.run(world, controller, world.observed_ego(), np.zeros(2), steps, key)
+    trace = control.loop(world, controller, world.observed_ego(), np.zeros(2), steps, key)
     return base.pack(controller.name, cfg.dt, world, trace), world.template

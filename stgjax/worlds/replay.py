@@ -87,7 +87,7 @@ def drive(
 ) -> Drive:
     """Receding-horizon STG along a recording longer than the horizon.
 
-    ``control.run`` of ``control.Controller("STG", cfg, execute,
+    ``control.loop`` of ``control.Controller("STG", cfg, execute,
     replan_iters)`` over a ``Replay`` of ``task``: a plan from scratch, then
     every ``execute`` steps a warm replan from the previous weights (a plan
     from scratch when it is infeasible), the fail-safe when no plan is
@@ -107,7 +107,7 @@ def drive(
     if not 1 <= execute <= n:
         raise ValueError(f"execute={execute} must be in 1..{n}")
     controller = control.Controller("STG", cfg, execute, replan_iters)
-    trace = control.run(
+    trace = control.loop(
         Replay(task, n), controller, np.asarray(task.ego), np.asarray(task.ego_accel), total, key
     )
     targets = np.asarray([c.target for c in trace.commands], np.float32)

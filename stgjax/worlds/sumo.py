@@ -3,13 +3,17 @@ simulation (``SumoWorld``), the observation of the actors around the ego in
 the scenario's Frenet frame, moving the ego, and scripted actor events
 (``base.Event``).
 
-``cosim.run`` loads the simulation and drives a ``SumoWorld`` with the
+``sumo_drive.drive`` loads the simulation and drives a ``SumoWorld`` with the
 controller of ``stgjax.core.control``.
 
-Not for: starting SUMO (``cosim.run``), scoring a run (``scores.score``).
+Not for: starting SUMO (``sumo_drive.drive``), scoring a run (``scores.score``).
 """
 
 from __future__ import annotations
+
+from stgjax import extras
+
+extras.need("sumo", "stgjax.worlds.sumo (the SUMO closed loop)")
 
 import functools
 
@@ -162,7 +166,7 @@ def _move_ego(ego_id: str, target: np.ndarray, vel: np.ndarray, path, ego_len: f
 
 class SumoWorld(base.LiveWorld):
     """A ``control.World`` of the libsumo simulation loaded in this process,
-    the ego ``ego_id`` in it (``cosim.run`` loads it).
+    the ego ``ego_id`` in it (``sumo_drive.drive`` loads it).
 
     Each step it records what it observed (``base.LiveWorld``: SUMO's
     collisions among it), and applies the scripted ``events`` before SUMO's

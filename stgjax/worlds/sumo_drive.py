@@ -3,12 +3,16 @@
 ``run(scenario, planner)`` replays the SUMO simulation a traffic scenario was
 recorded from (the same network, routes and seed, from ``scenario.meta``) up
 to the scenario's start, takes the ego out of SUMO's hands and drives it with
-the controller of ``stgjax.core.control`` in a ``sumo_world.SumoWorld``: every
+the controller of ``stgjax.core.control`` in a ``sumo.SumoWorld``: every
 step it reads the actors around the ego (a context subscription), converts
 them to the scenario's Frenet frame, predicts their motion over the horizon
 (``DEFAULT_PREDICTOR``: the acceleration of the last 0.5 s held for 2 s,
 and the lateral speed of the last 0.5 s for ``predict.LATERAL_HOLD``);
 the controller replans every ``execute`` steps (warm STG replans, a plan
+from stgjax import extras
+
+extras.need("sumo", "stgjax.worlds.sumo_drive (the SUMO closed loop)")
+
 from scratch when a warm one is infeasible) and brakes with its fail-safe
 when no plan is feasible or the ego is critically close to its lead
 (checked every step); the ego is moved with ``vehicle.moveToXY`` (position
@@ -45,7 +49,7 @@ from stgjax.scenarios import generate, networks, simulate
 from stgjax.worlds.base import Event, Run, pack
 from stgjax.worlds.sumo import DEFAULT_PREDICTOR, SumoWorld
 
-__all__ = ["DEFAULT_PREDICTOR", "CosimConfig", "Event", "run"]
+__all__ = ["DEFAULT_PREDICTOR", "CosimConfig", "Event", "drive"]
 
 Predictor = predict.Predictor
 
@@ -87,7 +91,7 @@ def _origin(scenario: Scenario) -> dict:
     need = ("ego_id", "t0", "sumo_seed", "density", "net_file")
     missing = [k for k in need if k not in meta]
     if scenario.ego.ndim != 1:
-        raise ValueError("cosim.run takes one scenario: use stgjax.index(batch, i)")
+        raise ValueError("sumo_drive.drive takes one scenario: use stgjax.index(batch, i)")
     if missing:
         raise ValueError(
             f"scenario.meta lacks {missing}: closed loop replays the SUMO run of a scenario "
@@ -104,7 +108,7 @@ def _job(meta: dict) -> simulate.Job:
     return generate.job(meta["net_file"], route, meta["density"], meta["sumo_seed"])
 
 
-def run(
+def drive(
     scenario: Scenario,
     planner_name: str | Callable[[Scenario], Any] = "STG",
     cfg: PlannerConfig | None = None,
@@ -127,7 +131,7 @@ def run(
       predictor: ``predict.Predictor``, ``(sd (n, 2), speed (n,), accel (n,),
         horizon, dt) -> (N+1, n, 2)``; by default the measured acceleration held
         for 2 s (``predict.held_acceleration``). The acceleration is measured
-        as the change of speed over the last ``runs.ACCEL_WINDOW`` steps.
+        as the change of speed over the last ``base.ACCEL_WINDOW`` steps.
       lateral_hold: how long an actor keeps its lateral speed (its change of d
         over the same steps) in the prediction [s]; 0: actors keep their d.
       events: scripted actor events (``Event``).
@@ -192,7 +196,7 @@ def run(
                 libsumo.vehicle.setSpeedMode(ego_id, 0)
                 libsumo.vehicle.setLaneChangeMode(ego_id, 0)
                 start = world.observed_ego()
-                trace = control.run(world, controller, start, scenario.ego_accel, steps, key)
+                trace = control.loop(world, controller, start, scenario.ego_accel, steps, key)
         finally:
             libsumo.close()
     name = "SL2015" if controller is None else controller.name
