@@ -46,7 +46,7 @@ def test_plan_and_evaluate_without_sumo_or_extras():
         import stgjax
         from stgjax.baselines import mfp_plan
         from stgjax.worlds import replay, scores
-        cfg = stgjax.PlannerConfig(iters=3)
+        cfg = stgjax.PlannerConfig().replace(iters=3)
         # a car 30 m ahead at 10 m/s in the ego's lane, the ego at 15 m/s
         t = np.arange(51) * 0.1
         actors = np.stack([30.0 + 10.0 * t, 0.0 * t], -1)[:, None]

@@ -57,6 +57,53 @@ def summarize(per: dict[str, np.ndarray]) -> dict[str, float]:
     return out
 
 
+def per_density(batches, per_all) -> tuple[dict, dict, list]:
+    """Table II per density, the per-scenario scores and STG's failures."""
+    results, per_scenario, failures = {}, {}, []
+    start = 0
+    for density, b in batches.items():
+        k = b.ego.shape[0]
+        sl = slice(start, start + k)
+        per_scenario[density] = {
+            p: {
+                name: per_all[p][name][sl].tolist()
+                for name in (*SCORES, "feasible", "collision", "kinematic_ok", "keeps_distance")
+            }
+            for p in PLANNERS
+        }
+        results[density] = {
+            p: summarize({m: per_all[p][m][sl] for m in (*SCORES, "feasible")}) for p in PLANNERS
+        }
+        # the paper's objective, scenario by scenario: how often STG's plan is the cheaper
+        below = per_all["STG"]["u_total"][sl] < per_all["MFP"]["u_total"][sl]
+        results[density]["STG"]["u_total_below_mfp"] = float(np.mean(below))
+        # where both planners found a feasible plan (MFP's fallback when it found
+        # none is its cheapest infeasible candidate, not a plan)
+        both = per_all["STG"]["feasible"][sl] & per_all["MFP"]["feasible"][sl]
+        results[density]["STG"]["u_total_below_mfp_both_feasible"] = (
+            float(np.mean(below[both])) if both.any() else None
+        )
+        # in the planner's own order (feasible first, then the lower U_total)
+        results[density]["STG"]["better_than_mfp"] = stats.better_share(
+            per_all["STG"]["u_total"][sl],
+            per_all["STG"]["feasible"][sl],
+            per_all["MFP"]["u_total"][sl],
+            per_all["MFP"]["feasible"][sl],
+        )
+        for i in np.flatnonzero(~per_all["STG"]["feasible"][sl]):
+            j = start + i
+            cause = (
+                "collision"
+                if per_all["STG"]["collision"][j]
+                else "kinematic limit"
+                if not per_all["STG"]["kinematic_ok"][j]
+                else "into a lead's safe distance"
+            )
+            failures.append(dict(density=density, index=int(i), cause=cause))
+        start += k
+    return results, per_scenario, failures
+
+
 def _fmt(x: Any, digits: int = 2) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
 

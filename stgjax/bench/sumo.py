@@ -4,11 +4,11 @@ For each density, the first ``--n`` scenarios of ``scenarios.traffic`` (seed
 ``--seed``, the first ``--pool`` of them) whose ego has road ahead for the whole
 run (``--duration`` seconds at the speed limit, plus a horizon) are driven by
 STG, MFP and SUMO's own SL2015 ego (``sumo_drive.drive``), in parallel worker
-processes (one libsumo per process). Each run's scores are written to ``OUT/runs/`` as soon as it ends
-(atomically), so a crash loses only its own run and a second invocation
-resumes where the first stopped. Writes ``OUT/closed_loop.json``,
-``OUT/closed_loop.md``, box plots and one animated GIF of an STG run per
-density.
+processes (one libsumo per process). Each run's scores are written to
+``OUT/runs/`` as soon as it ends (atomically), so a crash loses only its own
+run and a second invocation resumes where the first stopped. Writes
+``OUT/closed_loop.json``, ``OUT/closed_loop.md``, box plots and one animated
+GIF of an STG run per density.
 """
 
 from __future__ import annotations

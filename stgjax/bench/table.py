@@ -31,16 +31,7 @@ import numpy as np
 
 from stgjax.bench import cli, draws, stats
 from stgjax.bench import plan as bench_plan
-from stgjax.bench.report import (
-    PAPER,
-    PLANNERS,
-    SCORES,
-    figures,
-    gap_figure,
-    markdown,
-    summarize,
-    table,
-)
+from stgjax.bench.report import PAPER, SCORES, figures, gap_figure, markdown, per_density, table
 from stgjax.core import atomic
 
 
@@ -104,53 +95,6 @@ def _load(bc: BenchConfig, clock: bench_plan.Clock):
     return batches, all_sc
 
 
-def _per_density(batches, per_all) -> tuple[dict, dict, list]:
-    """Table II per density, the per-scenario scores and STG's failures."""
-    results, per_scenario, failures = {}, {}, []
-    start = 0
-    for density, b in batches.items():
-        k = b.ego.shape[0]
-        sl = slice(start, start + k)
-        per_scenario[density] = {
-            p: {
-                name: per_all[p][name][sl].tolist()
-                for name in (*SCORES, "feasible", "collision", "kinematic_ok", "keeps_distance")
-            }
-            for p in PLANNERS
-        }
-        results[density] = {
-            p: summarize({m: per_all[p][m][sl] for m in (*SCORES, "feasible")}) for p in PLANNERS
-        }
-        # the paper's objective, scenario by scenario: how often STG's plan is the cheaper
-        below = per_all["STG"]["u_total"][sl] < per_all["MFP"]["u_total"][sl]
-        results[density]["STG"]["u_total_below_mfp"] = float(np.mean(below))
-        # where both planners found a feasible plan (MFP's fallback when it found
-        # none is its cheapest infeasible candidate, not a plan)
-        both = per_all["STG"]["feasible"][sl] & per_all["MFP"]["feasible"][sl]
-        results[density]["STG"]["u_total_below_mfp_both_feasible"] = (
-            float(np.mean(below[both])) if both.any() else None
-        )
-        # in the planner's own order (feasible first, then the lower U_total)
-        results[density]["STG"]["better_than_mfp"] = stats.better_share(
-            per_all["STG"]["u_total"][sl],
-            per_all["STG"]["feasible"][sl],
-            per_all["MFP"]["u_total"][sl],
-            per_all["MFP"]["feasible"][sl],
-        )
-        for i in np.flatnonzero(~per_all["STG"]["feasible"][sl]):
-            j = start + i
-            cause = (
-                "collision"
-                if per_all["STG"]["collision"][j]
-                else "kinematic limit"
-                if not per_all["STG"]["kinematic_ok"][j]
-                else "into a lead's safe distance"
-            )
-            failures.append(dict(density=density, index=int(i), cause=cause))
-        start += k
-    return results, per_scenario, failures
-
-
 def run(bc: BenchConfig | argparse.Namespace) -> dict:
     """Runs the benchmark's phases and returns the report (see ``markdown``)."""
     if isinstance(bc, argparse.Namespace):
@@ -190,7 +134,7 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
         "SL2015": bench_plan.metrics_table(all_sc.recorded, all_sc, cfg),
     }
     per_all["MFP"]["feasible"] &= np.asarray(mfp_plans.found)
-    results, per_scenario, failures = _per_density(batches, per_all)
+    results, per_scenario, failures = per_density(batches, per_all)
     statistics = stats.report(per_scenario, SCORES, ("MFP", "SL2015"))
     spread, seed_spread, phase = None, None, "metrics"
     if len(keys) > 1:

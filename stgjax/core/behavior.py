@@ -154,7 +154,7 @@ def speed_window(c: Constraints, task: jax.Array) -> tuple[jax.Array, jax.Array]
     """The (s_dot_min, s_dot_max) the planner targets for the task.
 
     DTT uses Routine 1's speed window. FSPS returns only v_rec; our choice
-    (DESIGN.md) is to drive at most v_rec: window [min(s_dot_min, v_rec), v_rec].
+    (docs/design.md, "FSPS") is to drive at most v_rec: window [min(s_dot_min, v_rec), v_rec].
     """
     fsps = task == FSPS
     hi = jnp.where(fsps, c.v_rec, c.s_dot_max)

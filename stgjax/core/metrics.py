@@ -1,4 +1,4 @@
-"""Scores and feasibility of a trajectory (paper §IV-C; DESIGN.md §choices 5-6).
+"""Scores and feasibility of a trajectory (paper §IV-C; docs/design.md).
 
 The same functions score STG, MFP and the SUMO SL2015 trajectory, so the
 planners are compared on identical terms.

@@ -277,7 +277,7 @@ class Plan:
 
 @flax.struct.dataclass
 class Metrics:
-    """Scores of one trajectory (paper §IV-C and DESIGN.md §choices 5-6).
+    """Scores of one trajectory (paper §IV-C; docs/design.md, "Feasibility").
 
     Attributes:
       risk: time mean of U_o over k = 1..N.
