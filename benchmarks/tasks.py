@@ -20,7 +20,7 @@ import jax
 import numpy as np
 import sumolib
 
-import stgjax
+import stgjax.scenarios
 from stgjax import viz
 from stgjax.core import frenet, metrics
 

@@ -288,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     import flax.traverse_util
 
-    import stgjax
+    import stgjax.scenarios
     from stgjax.core import objective
 
     cfg = stgjax.PlannerConfig()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import SMALL
 
-import stgjax
+import stgjax.scenarios
 from stgjax.scenarios import networks
 from stgjax.worlds import base, scores
 from stgjax.worlds import sumo_drive as cosim

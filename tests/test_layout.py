@@ -103,7 +103,11 @@ def test_no_private_name_is_used_across_modules():
             # module._name, where module is one of stgjax's
             if isinstance(node, ast.Attribute) and node.attr.startswith("_"):
                 base = node.value
-                if isinstance(base, ast.Name) and base.id in stems and not node.attr.startswith("__"):
+                if (
+                    isinstance(base, ast.Name)
+                    and base.id in stems
+                    and not node.attr.startswith("__")
+                ):
                     bad.append(f"{path.name}:{node.lineno} {base.id}.{node.attr}")
             if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("stgjax"):
                 for a in node.names:

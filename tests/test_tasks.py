@@ -7,7 +7,7 @@ import pytest
 import sumolib
 from conftest import SMALL
 
-import stgjax
+import stgjax.scenarios
 from stgjax.core import frenet, metrics
 from stgjax.scenarios import networks, tasks
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import constant_speed_actors
 
-import stgjax
+import stgjax.scenarios
 from stgjax.bench import table as bench
 from stgjax.core import checks, predict
 from stgjax.scenarios import __main__ as scenarios_cli

@@ -66,7 +66,7 @@ class Job:
 
 def _one(job: Job, out: str, keep_trajectory: bool) -> dict:
     """Runs one closed-loop job in a worker; its JSON lands in OUT/runs."""
-    import stgjax
+    import stgjax.scenarios
     from stgjax.worlds import scores, sumo_drive
 
     t0 = time.perf_counter()
@@ -122,7 +122,7 @@ def long_enough(batch, duration: float, horizon_s: float = 5.0) -> list[int]:
 def _jobs(args: argparse.Namespace, densities: list[str]) -> list[Job]:
     """Every run of the benchmark; SUMO recordings are made here first (the
     workers read the cache)."""
-    import stgjax
+    import stgjax.scenarios
 
     picked = {}
     for d in densities:
@@ -140,7 +140,7 @@ def _jobs(args: argparse.Namespace, densities: list[str]) -> list[Job]:
 
 def _figures(results, named, animated, densities, args, out) -> None:
     """Box plots of the scores and a GIF of each animated run."""
-    import stgjax
+    import stgjax.scenarios
     from stgjax import viz
 
     plots = viz.box_plots(box_values(results, densities), metrics=BOX_METRICS)
