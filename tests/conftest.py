@@ -18,11 +18,14 @@ import pytest  # noqa: E402
 import stgjax  # noqa: E402
 
 # pytest-xdist workers of one run share JAX's persistent compilation cache, so
-# a planner that two test files compile is compiled once
+# a planner that two test files compile is compiled once. A size bound turns on
+# the cache's file lock (filelock): without it one worker can read an entry that
+# another is still writing, and crash on the partial executable.
 if run := os.environ.get("PYTEST_XDIST_TESTRUNUID"):
     jax.config.update(
         "jax_compilation_cache_dir", os.path.join(tempfile.gettempdir(), f"stgjax-xla-{run}")
     )
+    jax.config.update("jax_compilation_cache_max_size", 16 * 2**30)
 
 N = 50
 DT = 0.1

@@ -19,6 +19,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -113,3 +114,28 @@ def test_python_blocks_run(page, tmp_path, monkeypatch, capsys):
     for i, code in enumerate(blocks(page, "python")):
         exec(compile(code, f"{page.name} block {i + 1}", "exec"), namespace)
     assert capsys.readouterr().out  # every page's examples print what they show
+
+
+def _block(page: Path, heading: str) -> str:
+    """The first python block after ``heading`` on ``page``."""
+    text = page.read_text()
+    return re.search(r"```python\n(.*?)```", text[text.index(heading) :], re.S).group(1)
+
+
+@pytest.mark.slow
+def test_the_adapter_loop_drives_as_the_page_says(capsys):
+    names: dict = {}
+    code = _block(ROOT / "docs" / "closed-loop.md", "## Your own simulator")
+    exec(compile(code, "closed-loop.md", "exec"), names)
+    ego, cars = names["ego"], names["cars"]
+    # 3 s from 25 m/s behind a car at 20 m/s 60 m ahead: progress, no contact,
+    # and the ego in a lane (within 0.5 m of a centre)
+    assert ego[0] > 50.0
+    reach = np.array([5.0, 2.0])
+    assert not np.any(np.all(np.abs(cars - ego[:2]) < reach, axis=1))
+    assert np.min(np.abs(ego[1] - np.array([-4.0, 0.0, 4.0]))) < 0.5
+    assert "compiled in" in capsys.readouterr().out
+    # the scores of the trace, checked against it
+    s = names["s"]
+    assert s["progress"] == pytest.approx(ego[0], abs=1e-6)
+    assert not s["collision"] and s["lane_offset"] < 0.5

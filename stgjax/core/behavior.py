@@ -53,9 +53,10 @@ def lead_and_rear(
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """Nearest valid actor ahead and behind in the ego's path.
 
-    "In the path" is ``safety.is_lead`` (the bodies overlap laterally, with
-    SUMO's lateral safety gap), the one definition every module uses; the gap
-    is bumper to bumper, |s_actor - s_ego| minus half of both lengths.
+    The one definition of a lead is ``safety.leads`` (ahead, and in the path:
+    ``safety.is_lead``, the bodies overlap laterally, with SUMO's lateral
+    safety gap); the rear is its mirror image behind. Gaps are bumper to
+    bumper, |s_actor - s_ego| minus half of both lengths.
 
     Args:
       ego_sd: (2,) ego centre [m]; ego_size: (2,) (length, width) [m].
@@ -66,15 +67,12 @@ def lead_and_rear(
       (s_lead, v_lead, s_rear, v_rear): gaps [m] (``NO_ACTOR_GAP`` when
       there is none) and speeds [m/s] (0 when there is none).
     """
+    ahead, gap_ahead = safety.leads(ego_sd, ego_size, actors_sd, actor_size, actor_valid)
     ds = actors_sd[:, 0] - ego_sd[0]
-    in_path = actor_valid & safety.is_lead(
-        actors_sd[:, 1] - ego_sd[1], ego_size[1], actor_size[:, 1]
-    )
-    gap = jnp.abs(ds) - (ego_size[0] + actor_size[:, 0]) / 2
-    ahead = in_path & (ds > 0)
-    behind = in_path & (ds <= 0)
-    gap_lead = jnp.where(ahead, gap, NO_ACTOR_GAP)
-    gap_rear = jnp.where(behind, gap, NO_ACTOR_GAP)
+    in_path = safety.is_lead(actors_sd[:, 1] - ego_sd[1], ego_size[1], actor_size[:, 1])
+    behind = actor_valid & in_path & (ds <= 0)
+    gap_lead = jnp.where(ahead, gap_ahead, NO_ACTOR_GAP)
+    gap_rear = jnp.where(behind, -ds - (ego_size[0] + actor_size[:, 0]) / 2, NO_ACTOR_GAP)
     i_lead, i_rear = jnp.argmin(gap_lead), jnp.argmin(gap_rear)
     has_lead, has_rear = jnp.any(ahead), jnp.any(behind)
     return (
