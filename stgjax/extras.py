@@ -8,7 +8,9 @@ extras of ``pyproject.toml``:
 - ``sumo``: SUMO scenarios (``stgjax.scenarios``), the bench
   (``python -m stgjax.bench``), the SUMO closed loop and training the start;
 - ``highway``: the closed loop in highway-env;
-- ``plot``: figures (``stgjax.viz``).
+- ``plot``: figures (``stgjax.viz``);
+- ``commonroad``: CommonRoad scenarios and CommonRoad's checks
+  (``stgjax.commonroad``).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ EXTRAS = {
     "sumo": ("libsumo", "sumolib", "matplotlib", "tqdm", "scipy"),
     "highway": ("highway_env", "matplotlib", "scipy"),
     "plot": ("matplotlib",),
+    "commonroad": ("commonroad", "commonroad_dc", "matplotlib"),
 }
 
 

@@ -64,7 +64,12 @@ def test_plan_and_evaluate_without_sumo_or_extras():
 
 @pytest.mark.parametrize(
     "module, extra",
-    [("stgjax.scenarios", "sumo"), ("stgjax.worlds.sumo_drive", "sumo"), ("stgjax.viz", "plot")],
+    [
+        ("stgjax.scenarios", "sumo"),
+        ("stgjax.worlds.sumo_drive", "sumo"),
+        ("stgjax.viz", "plot"),
+        ("stgjax.commonroad", "commonroad"),
+    ],
 )
 def test_an_extras_module_says_which_extra(module, extra):
     out = _blocked(f"import {module}")

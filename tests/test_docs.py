@@ -31,6 +31,7 @@ PARSERS = {
     "stgjax.bench.sumo": "stgjax.bench.sumo",
     "stgjax.bench.highway": "stgjax.bench.highway",
     "stgjax.train": "stgjax.train",
+    "stgjax.commonroad": "stgjax.commonroad.__main__",
 }
 SETUP = ("python3 -m venv .venv", ". .venv/bin/activate", "python -m pytest")
 
@@ -71,6 +72,9 @@ def _check(command: str, tmp_path: Path) -> None:
     argv = shlex.split(command)
     if command.startswith(SETUP) or argv[:2] == ["jupyter", "lab"]:
         return
+    if argv[:3] == ["pip", "install", "--no-deps"] and argv[3] == "-r":
+        assert (ROOT / argv[4]).is_file(), command
+        return
     if argv[:3] == ["pip", "install", "-e"]:
         spec = argv[3]
         assert spec == "." or re.fullmatch(r"\.\[[\w,]+\]", spec), command
@@ -79,7 +83,7 @@ def _check(command: str, tmp_path: Path) -> None:
         return
     if argv[:2] == ["python", "-m"] and argv[2] in PARSERS:
         args = argv[3:]
-        if "--out" not in args and argv[2] != "stgjax.train":
+        if "--out" not in args and argv[2] != "stgjax.train":  # a writable --out
             args += ["--out", str(tmp_path / "out")]
         importlib.import_module(PARSERS[argv[2]]).parse(args)
         return

@@ -19,6 +19,7 @@ LAYERS = {
     "bench": 3,
     "train": 3,
     "viz": 3,
+    "commonroad": 3,  # a reader of CommonRoad files and its command line
 }
 
 

@@ -1,0 +1,114 @@
+"""``python -m stgjax.commonroad FILE...``: plan CommonRoad scenarios and check
+every plan with CommonRoad's own tools.
+
+For each file and planner: the plan, its CommonRoad solution
+(``DIR/<benchmark id>-<planner>.xml``, KS states of the BMW 320i, vehicle
+type 2), stgjax's verdict and CommonRoad's (collision, kinematic
+feasibility, road boundary). Writes ``DIR/results.json`` (one record per
+plan, written as each ends, atomically) and ``DIR/results.md``; a file that
+fails to read or plan is reported and the others go on.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("PROTOCOL_BUFFERS_PYTHON_IMPLEMENTATION", "python")
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from stgjax.bench import cli
+from stgjax.commonroad import check, plan, read, solution, verdict, write
+from stgjax.commonroad.solve import PLANNERS
+from stgjax.core import atomic
+
+
+def one(file: Path, planner: str, out: Path) -> dict:
+    """One (file, planner) record of ``results.json``."""
+    t0 = time.perf_counter()
+    record: dict = dict(file=str(file), planner=planner)
+    try:
+        scenario, problem = read(file)
+        positions = plan(scenario, planner)
+        name = f"{problem.benchmark_id}-{planner}.xml"
+        sol = solution(positions, scenario, problem)
+        write(sol, out, name)
+        mine = verdict(positions, scenario)
+        record.update(
+            scenario=problem.benchmark_id, feasible=mine["feasible"], why=mine["why"],
+            solution=name, commonroad=check(sol, problem), notes=list(problem.notes), error=None,
+        )  # fmt: skip
+    except Exception as err:  # one file's failure is reported, the others go on
+        record.update(error=f"{type(err).__name__}: {err}")
+    record["wall_s"] = time.perf_counter() - t0
+    return record
+
+
+def agree(r: dict) -> bool | None:
+    """Whether stgjax's "feasible" and CommonRoad's three checks agree."""
+    if r.get("error"):
+        return None
+    return r["feasible"] == all(r["commonroad"].values())
+
+
+def markdown(records: list[dict]) -> str:
+    """The Markdown table of the records."""
+    lines = [
+        "| scenario | planner | stgjax feasible (why not) | CommonRoad collision-free "
+        "| KS-feasible | on road | agree |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in records:
+        if r.get("error"):
+            lines.append(f"| {Path(r['file']).name} | {r['planner']} | error: {r['error']} |||||")
+            continue
+        c = r["commonroad"]
+        mine = "yes" if r["feasible"] else f"no ({r['why']})"
+        yes = lambda b: "yes" if b else "no"  # noqa: E731
+        lines.append(
+            f"| {r['scenario']} | {r['planner']} | {mine} | {yes(c['collision_free'])} "
+            f"| {yes(c['kinematic'])} | {yes(c['on_road'])} | {yes(agree(r))} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = cli.parser("python -m stgjax.commonroad", __doc__)
+    ap.add_argument("files", nargs="+", help="CommonRoad scenario files (.xml)")
+    ap.add_argument("--planners", default="STG,MFP", help="comma list of STG, MFP")
+    ap.add_argument("--out", default="results/commonroad", help="solutions and results folder")
+    args = ap.parse_args(argv)
+    args.planners = list(dict.fromkeys(p.strip() for p in args.planners.split(",") if p.strip()))
+    if not args.planners or any(p not in PLANNERS for p in args.planners):
+        ap.error(f"--planners {','.join(args.planners)!r}: use some of {', '.join(PLANNERS)}")
+    for f in args.files:
+        if not Path(f).is_file():
+            ap.error(f"{f}: no such file; give CommonRoad .xml scenario files")
+    cli.check_writable(ap, [("--out", Path(args.out))])
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    out = Path(args.out)
+    records = []
+    for f in args.files:
+        for p in args.planners:
+            records.append(one(Path(f), p, out))
+            r = records[-1]
+            status = r["error"] or f"stgjax {r['feasible']}, CommonRoad {r['commonroad']}"
+            print(f"{Path(f).name} {p}: {status}", flush=True)
+            atomic.write_text(out / "results.json", json.dumps(records, indent=1))
+    text = markdown(records)
+    atomic.write_text(out / "results.md", text)
+    print(text)
+    print(f"wrote {out / 'results.json'}, {out / 'results.md'} and the solutions")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

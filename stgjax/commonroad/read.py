@@ -1,0 +1,246 @@
+"""A CommonRoad scenario and planning problem as a ``Scenario`` (``read``)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+from commonroad.common.file_reader import CommonRoadFileReader
+from commonroad.common.solution import VehicleType
+from commonroad_dc.feasibility.vehicle_dynamics import VehicleDynamics
+
+import stgjax
+from stgjax.core import frenet
+from stgjax.core.types import Scenario
+
+VEHICLE = VehicleType.BMW_320i  # CommonRoad's vehicle type 2
+BEHIND = 60.0  # m of reference path kept behind the ego (for the actors behind it)
+SPACING = 2.0  # m between the reference path's vertices
+MAX_POINTS = 512  # the path's padding: every file of one padding shares one compile
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """What ``read`` knows of the file besides the ``Scenario``.
+
+    Attributes:
+      file: the CommonRoad file; benchmark_id: its benchmark id.
+      scenario, planning_problems: commonroad-io's objects, for the checks.
+      planning_problem_id: the planned problem's id.
+      lanelets: the reference path's lanelet ids, from behind the ego on.
+      v_max: the speed limit read from the map [m/s] (None: none found,
+        ``Limits``' default applies).
+      notes: what the reader had to approximate or report.
+    """
+
+    file: Path
+    benchmark_id: str
+    scenario: Any
+    planning_problems: Any
+    planning_problem_id: int
+    lanelets: tuple[int, ...]
+    v_max: float | None
+    notes: tuple[str, ...]
+
+
+def _value(x: Any) -> Any:
+    """A state's value: a shape's centre, an interval's middle, else itself."""
+    if hasattr(x, "center"):
+        return np.asarray(x.center, np.float64)
+    if hasattr(x, "start") and hasattr(x, "end"):
+        return 0.5 * (float(x.start) + float(x.end))
+    return x
+
+
+def resample(xy: np.ndarray, spacing: float = SPACING) -> np.ndarray:
+    """(P, 2) polyline -> vertices every ``spacing`` metres along it [m]
+    (the last vertex kept), so a path's padding does not depend on how
+    densely its map was drawn."""
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-6])
+    xy, s = xy[keep], np.concatenate([[0.0], np.cumsum(seg[seg > 1e-6])])
+    at = np.append(np.arange(0.0, s[-1], spacing), s[-1])
+    return np.stack([np.interp(at, s, xy[:, 0]), np.interp(at, s, xy[:, 1])], -1)
+
+
+def _chain(net: Any, first: int, ahead: float) -> tuple[list[int], np.ndarray]:
+    """The ego's lanelet, predecessors up to ``BEHIND`` m and successors up to
+    ``ahead`` m (the first of each), and their centre line."""
+    ids, back = [first], 0.0
+    lanelet = net.find_lanelet_by_id(first)
+    while lanelet.predecessor and back < BEHIND:
+        lanelet = net.find_lanelet_by_id(lanelet.predecessor[0])
+        if lanelet.lanelet_id in ids:
+            break
+        ids.insert(0, lanelet.lanelet_id)
+        back += lanelet.distance[-1]
+    lanelet, on = net.find_lanelet_by_id(first), net.find_lanelet_by_id(first).distance[-1]
+    while lanelet.successor and on < ahead:
+        lanelet = net.find_lanelet_by_id(lanelet.successor[0])
+        if lanelet.lanelet_id in ids:
+            break
+        ids.append(lanelet.lanelet_id)
+        on += lanelet.distance[-1]
+    xy = np.concatenate([net.find_lanelet_by_id(i).center_vertices for i in ids])
+    return ids, xy
+
+
+def _ego_lanelet(net: Any, position: np.ndarray, heading: float) -> int:
+    """The lanelet under the ego whose direction is nearest its heading."""
+    ids = net.find_lanelet_by_position([position])[0]
+    if not ids:
+        raise ValueError(f"the planning problem's initial position {position} is on no lanelet")
+
+    def misalignment(i: int) -> float:
+        c = net.find_lanelet_by_id(i).center_vertices
+        k = int(np.argmin(np.linalg.norm(c - position, axis=1)))
+        k = min(k, len(c) - 2)
+        d = c[k + 1] - c[k]
+        return abs(np.angle(np.exp(1j * (np.arctan2(d[1], d[0]) - heading))))
+
+    return min(ids, key=misalignment)
+
+
+def _lanes(net: Any, ego_lanelet: int, path: frenet.ReferencePath, s0: float, position):
+    """Lane centres' d at the ego's s and their mean width at the ego: the
+    ego's lanelet and those beside it in the same direction."""
+    lane = net.find_lanelet_by_id(ego_lanelet)
+    found = [lane]
+    for side, same in (
+        ("adj_left", "adj_left_same_direction"),
+        ("adj_right", "adj_right_same_direction"),
+    ):
+        cur = lane
+        while getattr(cur, side) is not None and getattr(cur, same):
+            cur = net.find_lanelet_by_id(getattr(cur, side))
+            if cur in found:
+                break
+            found.append(cur)
+    centres, widths = [], []
+    for la in found:
+        xy = resample(la.center_vertices)[:MAX_POINTS]
+        padded = np.concatenate([xy, np.repeat(xy[-1:], MAX_POINTS - len(xy), 0)])  # one compile
+        sd = np.asarray(frenet.to_frenet(jnp.asarray(padded, jnp.float32), path))[: len(xy)]
+        order = np.argsort(sd[:, 0])
+        centres.append(float(np.interp(s0, sd[order, 0], sd[order, 1])))
+        k = int(np.argmin(np.linalg.norm(la.center_vertices - position, axis=1)))
+        widths.append(float(np.linalg.norm(la.left_vertices[k] - la.right_vertices[k])))
+    return np.sort(np.asarray(centres)), float(np.mean(widths))
+
+
+def _speed_limit(net: Any, ids: list[int]) -> float | None:
+    """The lowest MAX_SPEED sign on the path's lanelets [m/s], or None."""
+    limits = []
+    for i in ids:
+        for sign_id in net.find_lanelet_by_id(i).traffic_signs:
+            for element in net.find_traffic_sign_by_id(sign_id).traffic_sign_elements:
+                if (
+                    element.traffic_sign_element_id.name == "MAX_SPEED"
+                    and element.additional_values
+                ):
+                    limits.append(float(element.additional_values[0]))
+    return min(limits) if limits else None
+
+
+def _actors(scenario: Any, t0: int, horizon: int, dt: float) -> tuple[np.ndarray, ...]:
+    """Every obstacle's centre (N+1, M, 2) [m], orientation and speed (N+1, M),
+    valid (N+1, M) and size (M, 2), resampled from the recording's dt to
+    ``dt`` (linear between recorded steps; outside the recording invalid)."""
+    obstacles = list(scenario.dynamic_obstacles) + list(scenario.static_obstacles)
+    n1, m = horizon + 1, len(obstacles)
+    xy, yaw = np.zeros((n1, m, 2)), np.zeros((n1, m))
+    speed, valid = np.zeros((n1, m)), np.zeros((n1, m), bool)
+    size = np.zeros((m, 2))
+    for j, ob in enumerate(obstacles):
+        shape = ob.obstacle_shape
+        size[j] = (getattr(shape, "length", 4.5), getattr(shape, "width", 1.8))
+        for k in range(n1):
+            step = t0 + k * dt / scenario.dt
+            lo, hi = int(np.floor(step + 1e-9)), int(np.ceil(step - 1e-9))
+            a, b = ob.state_at_time(lo), ob.state_at_time(hi)
+            if a is None or b is None:
+                continue
+            w = step - lo
+            pa, pb = _value(a.position), _value(b.position)
+            xy[k, j] = (1 - w) * pa + w * pb
+            ya, yb = float(_value(a.orientation)), float(_value(b.orientation))
+            yaw[k, j] = ya + w * np.angle(np.exp(1j * (yb - ya)))
+            va, vb = (float(_value(getattr(s, "velocity", 0.0) or 0.0)) for s in (a, b))
+            speed[k, j] = (1 - w) * va + w * vb
+            valid[k, j] = True
+    return xy, yaw, speed, valid, size
+
+
+def read(
+    file: str | Path,
+    *,
+    horizon: int = 50,
+    dt: float = 0.1,
+    max_actors: int = 24,
+    planning_problem_id: int | None = None,
+) -> tuple[Scenario, Problem]:
+    """A CommonRoad file's planning problem as a ``Scenario`` (instantaneous
+    initial speed) and the ``Problem`` that writes and checks its solutions.
+
+    Actors are the ``max_actors`` obstacles nearest the ego over the horizon
+    whose centre lies on the road (within a lane width of the outer lanes).
+
+    Raises:
+      ValueError: the file's planning problem cannot be read as a lane-based
+        scene (no lanelet under the ego, an unknown planning problem id).
+    """
+    file = Path(file)
+    cr, problems = CommonRoadFileReader(str(file)).open()
+    pps = problems.planning_problem_dict
+    pid = next(iter(pps)) if planning_problem_id is None else planning_problem_id
+    if pid not in pps:
+        raise ValueError(f"planning_problem_id={pid}: the file has {sorted(pps)}")
+    init = pps[pid].initial_state
+    position, heading = np.asarray(init.position, np.float64), float(init.orientation)
+    v0, a0 = float(init.velocity), float(getattr(init, "acceleration", 0.0) or 0.0)
+    net = cr.lanelet_network
+    first = _ego_lanelet(net, position, heading)
+    ids, centre = _chain(net, first, ahead=max(v0, 10.0) * horizon * dt * 1.5 + 50.0)
+    path = frenet.ReferencePath.from_polyline(resample(centre), max_points=MAX_POINTS)
+    s0, d0 = (float(x) for x in frenet.to_frenet(jnp.asarray(position, jnp.float32), path))
+    rel = heading - float(frenet.heading(jnp.float32(s0), path))
+    centres, width = _lanes(net, first, path, s0, position)
+    notes = []
+    v_max = _speed_limit(net, ids)
+    limits = stgjax.Limits.create() if v_max is None else stgjax.Limits.create(v_max=v_max)
+    if v0 > float(limits.v_max):
+        notes.append(f"the ego starts at {v0:.2f} m/s, above the limit {float(limits.v_max):.2f}")
+    xy, yaw, speed, valid, size = _actors(cr, int(init.time_step), horizon, dt)
+    sd = np.asarray(frenet.to_frenet(jnp.asarray(xy, jnp.float32), path), np.float64)
+    road = (centres.min() - 1.5 * width, centres.max() + 1.5 * width)
+    valid &= (sd[..., 1] > road[0]) & (sd[..., 1] < road[1])
+    valid &= (sd[..., 0] > 0.0) & (sd[..., 0] < float(path.length))
+    near = np.where(valid, np.abs(sd[..., 0] - s0), np.inf).min(axis=0)
+    keep = [j for j in np.argsort(near) if np.isfinite(near[j])][:max_actors]
+    s_heading = np.asarray(frenet.heading(jnp.asarray(sd[..., 0], jnp.float32), path))
+    s_speed = speed * np.cos(yaw - s_heading)
+    vd = VehicleDynamics.KS(VEHICLE).parameters
+    meta = dict(source="commonroad", benchmark_id=str(cr.scenario_id), file=str(file))
+    scenario = stgjax.make_scenario(
+        ego=[s0, d0, v0 * np.cos(rel), v0 * np.sin(rel)],
+        actors=np.where(valid[..., keep, None], sd[:, keep], 0.0),
+        actor_speed=np.where(valid[:, keep], s_speed[:, keep], 0.0),
+        actor_size=size[keep].reshape(-1, 2),
+        actor_valid=valid[:, keep],
+        ego_accel=[a0 * np.cos(rel), a0 * np.sin(rel)],
+        ego_size=(vd.l, vd.w),
+        lane_centers=centres,
+        lane_width=width,
+        limits=limits,
+        reference_path=path,
+        horizon=horizon,
+        dt=dt,
+        instantaneous=True,
+        max_actors=max_actors,
+        meta=meta,
+    )
+    problem = Problem(file, str(cr.scenario_id), cr, problems, pid, tuple(ids), v_max, tuple(notes))
+    return scenario, problem

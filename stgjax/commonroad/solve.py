@@ -1,0 +1,170 @@
+"""Plan a CommonRoad problem, write the plan as a solution and check it.
+
+``plan`` gives the (N+1, 2) Frenet positions of STG or MFP; ``solution``
+turns them into a CommonRoad ``Solution`` (KS states of ``read.VEHICLE``,
+at the scenario's own time step); ``check`` runs CommonRoad's collision,
+kinematic-feasibility and road-boundary checks on it; ``verdict`` is
+stgjax's own feasibility with the rule that failed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+from commonroad.common.solution import (
+    CommonRoadSolutionWriter,
+    CostFunction,
+    PlanningProblemSolution,
+    Solution,
+    VehicleModel,
+)
+from commonroad.prediction.prediction import TrajectoryPrediction
+from commonroad.scenario.state import KSState
+from commonroad.scenario.trajectory import Trajectory
+from commonroad_dc.boundary import boundary
+from commonroad_dc.collision.collision_detection.pycrcc_collision_dispatch import (
+    create_collision_checker,
+    create_collision_object,
+)
+from commonroad_dc.feasibility import solution_checker
+from commonroad_dc.feasibility.vehicle_dynamics import VehicleDynamics
+
+import stgjax
+from stgjax.baselines import mfp_plan
+from stgjax.commonroad.read import VEHICLE, Problem
+from stgjax.core import frenet
+from stgjax.core.config import PlannerConfig
+from stgjax.core.types import Scenario
+
+PLANNERS = ("STG", "MFP")
+
+
+def plan(
+    scenario: Scenario, planner: str = "STG", cfg: PlannerConfig | None = None, key: Any = None
+) -> np.ndarray:
+    """(N+1, 2) Frenet positions [m] of ``planner`` ("STG" or "MFP")."""
+    cfg = PlannerConfig() if cfg is None else cfg
+    if planner == "STG":
+        return np.asarray(stgjax.plan(scenario, cfg, key).positions, np.float64)
+    if planner == "MFP":
+        return np.asarray(mfp_plan(scenario, cfg).positions, np.float64)
+    raise ValueError(f"planner={planner!r}: use one of {PLANNERS}")
+
+
+def verdict(positions: np.ndarray, scenario: Scenario, cfg: PlannerConfig | None = None) -> dict:
+    """stgjax's feasibility of a plan, and the first rule it breaks ("why"):
+    a collision, a kinematic or road limit, or a lead's safe distance."""
+    cfg = PlannerConfig() if cfg is None else cfg
+    m = stgjax.evaluate(jnp.asarray(positions, jnp.float32), scenario, cfg)
+    why = None
+    if bool(m.collision):
+        why = "collision"
+    elif not bool(m.kinematic_ok):
+        why = "kinematic or road limit"
+    elif not bool(m.keeps_distance):
+        why = "into a lead's safe distance"
+    return dict(feasible=bool(m.feasible), why=why)
+
+
+def _ks_states(
+    positions: np.ndarray, scenario: Scenario, problem: Problem, dt: float
+) -> list[KSState]:
+    """KS states of the plan at the scenario's own time step: the centre's
+    position, the orientation of the motion, the speed and the steering
+    angle of the yaw rate (atan(wheelbase * yaw rate / speed))."""
+    xy = np.asarray(
+        frenet.to_cartesian(jnp.asarray(positions, jnp.float32), scenario.reference_path)
+    )
+    xy = xy.astype(np.float64)
+    init = problem.planning_problems.planning_problem_dict[
+        problem.planning_problem_id
+    ].initial_state
+    xy[0] = np.asarray(init.position, np.float64)  # the solution starts where the problem does
+    step = xy[2:] - xy[:-2]
+    yaw = np.concatenate(
+        [[float(init.orientation)], np.arctan2(step[:, 1], step[:, 0]),
+         [np.arctan2(*(xy[-1] - xy[-2])[::-1])]]
+    )  # fmt: skip
+    yaw = np.unwrap(yaw)
+    speed = np.concatenate(
+        [[float(init.velocity)], np.linalg.norm(step, axis=1) / (2 * dt),
+         [np.linalg.norm(xy[-1] - xy[-2]) / dt]]
+    )  # fmt: skip
+    p = VehicleDynamics.KS(VEHICLE).parameters
+    steer = np.arctan((p.a + p.b) * np.gradient(yaw, dt) / np.maximum(speed, 0.5))
+    steer = np.clip(steer, p.steering.min, p.steering.max)
+    steer[0] = 0.0
+    every = int(round(problem.scenario.dt / dt))
+    if not np.isclose(every * dt, problem.scenario.dt):
+        raise ValueError(
+            f"the scenario's time step {problem.scenario.dt} s is not a multiple of the "
+            f"planner's {dt} s; plan with PlannerConfig(dt=...) that divides it"
+        )
+    t0 = int(init.time_step)
+    return [
+        KSState(
+            time_step=t0 + i,
+            position=xy[k],
+            steering_angle=float(steer[k]),
+            velocity=float(speed[k]),
+            orientation=float(yaw[k]),
+        )  # fmt: skip
+        for i, k in enumerate(range(0, len(xy), every))
+    ]
+
+
+def solution(
+    positions: np.ndarray, scenario: Scenario, problem: Problem, dt: float = 0.1
+) -> Solution:
+    """The plan as a CommonRoad ``Solution``: a KS state trajectory of
+    ``read.VEHICLE`` for the planned problem."""
+    states = _ks_states(positions, scenario, problem, dt)
+    pps = PlanningProblemSolution(
+        planning_problem_id=problem.planning_problem_id,
+        vehicle_model=VehicleModel.KS,
+        vehicle_type=VEHICLE,
+        cost_function=CostFunction.WX1,
+        trajectory=Trajectory(initial_time_step=states[0].time_step, state_list=states),
+    )
+    return Solution(problem.scenario.scenario_id, [pps])
+
+
+def _ego(sol: Solution) -> Any:
+    """The solution's ego as a time-variant collision object (its KS shape)."""
+    pps = sol.planning_problem_solutions[0]
+    shape = VehicleDynamics.from_model(pps.vehicle_model, pps.vehicle_type).shape
+    return create_collision_object(TrajectoryPrediction(trajectory=pps.trajectory, shape=shape))
+
+
+def check(sol: Solution, problem: Problem) -> dict[str, bool]:
+    """CommonRoad's verdicts on a solution: collision_free (no obstacle
+    overlaps the ego at any step), kinematic (the KS model of the vehicle type
+    reproduces every step: ``solution_checker.solution_feasible``) and on_road
+    (the ego's body crosses no road boundary: the boundary's oriented
+    rectangles, ``boundary.create_road_boundary_obstacle``, which needs no
+    triangulation package)."""
+    ego = _ego(sol)
+    out = {"collision_free": not create_collision_checker(problem.scenario).collide(ego)}
+    road = boundary.create_road_boundary_obstacle(
+        problem.scenario, method="obb_rectangles", return_scenario_obstacle=False
+    )
+    out["on_road"] = not road.collide(ego)
+    try:
+        feasible = solution_checker.solution_feasible(
+            sol, problem.scenario.dt, problem.planning_problems
+        )
+        out["kinematic"] = bool(all(v[0] for v in feasible.values()))
+    except solution_checker.SolutionCheckerException:
+        out["kinematic"] = False
+    return out
+
+
+def write(sol: Solution, folder: str | Path, name: str) -> Path:
+    """Writes ``sol`` as ``folder/name`` (CommonRoad's XML); returns the path."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    CommonRoadSolutionWriter(sol).write_to_file(str(folder), name, overwrite=True)
+    return folder / name
