@@ -1,7 +1,6 @@
 """Shared scenario builders and a small planner config (one compile per session)."""
 
 import os
-import tempfile
 
 # The tests compile many planner variants and run each briefly: with XLA's
 # backend optimisation off they compile about a quarter faster (and run about
@@ -17,15 +16,17 @@ import pytest  # noqa: E402
 
 import stgjax  # noqa: E402
 
-# pytest-xdist workers of one run share JAX's persistent compilation cache, so
-# a planner that two test files compile is compiled once. A size bound turns on
-# the cache's file lock (filelock): without it one worker can read an entry that
-# another is still writing, and crash on the partial executable.
-if run := os.environ.get("PYTEST_XDIST_TESTRUNUID"):
-    jax.config.update(
-        "jax_compilation_cache_dir", os.path.join(tempfile.gettempdir(), f"stgjax-xla-{run}")
-    )
-    jax.config.update("jax_compilation_cache_max_size", 16 * 2**30)
+# No persistent compilation cache in the tests: writing and reading its entries
+# (serialising executables) crashed worker processes that had compiled many
+# programs. Each test file's compiled programs are dropped when it ends, so a
+# worker's memory does not grow with the files it runs.
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _drop_compiled_programs():
+    yield
+    jax.clear_caches()
+
 
 N = 50
 DT = 0.1
