@@ -12,7 +12,7 @@ from conftest import SMALL
 
 from stgjax import commonroad as cr
 from stgjax.commonroad import __main__ as cr_cli
-from stgjax.core import frenet
+from stgjax.core import frenet, metrics
 
 DATA = __import__("pathlib").Path(__file__).parent / "data" / "commonroad"
 FILES = sorted(DATA.glob("*.xml"))
@@ -89,9 +89,8 @@ def test_collision_verdicts_agree_on_a_constant_velocity_control(read_all):
     for name, (sc, problem) in read_all.items():
         s0, d0, v = (float(x) for x in sc.ego[:3])
         positions = np.stack([s0 + v * t, np.full_like(t, d0)], -1)
-        mine = cr.verdict(positions, sc, SMALL)
+        stg_collides = bool(metrics.collisions(jnp.asarray(positions, jnp.float32), sc).any())
         theirs = cr.check(cr.solution(positions, sc, problem), problem)
-        stg_collides = mine["why"] == "collision"
         assert stg_collides == (not theirs["collision_free"]), name
 
 
@@ -121,3 +120,84 @@ def test_the_command_names_bad_input(tmp_path, capsys):
         with pytest.raises(SystemExit):
             cr_cli.parse([*argv, "--out", str(tmp_path)])
         assert match in capsys.readouterr().err
+
+
+def test_the_rear_axle_on_a_circle():
+    # a KS vehicle on a steady circle: its rear axle runs on radius r, its
+    # centre (b ahead) on R = sqrt(r^2 + b^2); the heading is the rear axle's
+    # tangent, asin(b / R) inside the centre's, and the rear axle's speed is
+    # the centre's times r / R (by hand: the rigid body turns about the circle's
+    # centre, the rear axle's velocity is along the heading)
+    from stgjax.commonroad import solve
+
+    b, r, w = 1.5, 40.0, 0.2  # m, m, rad/s
+    big = np.hypot(r, b)
+    t = np.arange(51) * 0.1
+    phase = w * t  # the centre's angle on its circle
+    xy = big * np.stack([np.cos(phase), np.sin(phase)], -1)
+    yaw0 = np.pi / 2 - np.arcsin(b / big)  # the centre's tangent, turned inward
+    yaw, speed = solve._rear_axle(xy, 0.1, yaw0, b)
+    np.testing.assert_allclose(yaw - phase, yaw0, atol=2e-3)
+    chord = 2 * big * np.sin(w * 0.1 / 2) / 0.1  # the centre's step-mean speed
+    np.testing.assert_allclose(speed[1:-1], chord * r / big, rtol=1e-3)
+
+
+def test_an_obstacle_that_is_the_egos_own_recording_is_removed(tmp_path):
+    # some files keep the recorded vehicle the planning problem replaced; a
+    # copy of the A9 file with such an obstacle reads as the file itself
+    from commonroad.common.file_reader import CommonRoadFileReader
+    from commonroad.common.file_writer import CommonRoadFileWriter, OverwriteExistingFile
+    from commonroad.geometry.shape import Rectangle
+    from commonroad.prediction.prediction import TrajectoryPrediction
+    from commonroad.scenario.obstacle import DynamicObstacle, ObstacleType
+    from commonroad.scenario.state import InitialState, KSState
+    from commonroad.scenario.trajectory import Trajectory
+
+    f = DATA / "DEU_A9-3_1_T-1.xml"
+    scenario, problems = CommonRoadFileReader(str(f)).open()
+    init = next(iter(problems.planning_problem_dict.values())).initial_state
+    states = [
+        KSState(time_step=init.time_step + k, position=init.position + [init.velocity * 0.2 * k, 0],
+                orientation=init.orientation, velocity=init.velocity, steering_angle=0.0)
+        for k in range(1, 10)
+    ]  # fmt: skip
+    own = DynamicObstacle(
+        scenario.generate_object_id(), ObstacleType.CAR, Rectangle(4.5, 1.8),
+        InitialState(time_step=init.time_step, position=init.position, orientation=init.orientation,
+                     velocity=init.velocity, acceleration=0.0, yaw_rate=0.0, slip_angle=0.0),
+        TrajectoryPrediction(Trajectory(init.time_step + 1, states), Rectangle(4.5, 1.8)),
+    )  # fmt: skip
+    scenario.add_objects(own)
+    copy = tmp_path / f.name
+    CommonRoadFileWriter(scenario, problems).write_to_file(str(copy), OverwriteExistingFile.ALWAYS)
+    sc, problem = cr.read(copy)
+    want, _ = cr.read(f)
+    assert any(f"obstacle {own.obstacle_id} is the ego's own recording" in n for n in problem.notes)
+    assert problem.scenario.obstacle_by_id(own.obstacle_id) is None  # nor in CommonRoad's checks
+    np.testing.assert_array_equal(np.asarray(sc.actor_valid), np.asarray(want.actor_valid))
+
+
+def test_the_road_edges_are_the_outer_lanelets_bounds(read_all):
+    # the left edge of US-101's leftmost lane, from its lanelet's left bound:
+    # the ego's body is inside it, and the edges enclose every lane centre
+    for name, (sc, _) in read_all.items():
+        half = float(sc.ego_size[1]) / 2
+        right, left = float(sc.d_lower) - half, float(sc.d_upper) + half
+        centres = np.asarray(sc.lane_centers)[np.asarray(sc.lane_valid)]
+        assert right < centres.min() - 1.0 and left > centres.max() + 1.0, name
+        assert right - 1e-6 <= float(sc.ego[1]) - half and float(sc.ego[1]) + half <= left + 1e-6
+
+
+@pytest.mark.slow
+def test_every_plan_stgjax_calls_feasible_passes_commonroads_checks(read_all):
+    # the claim of the CommonRoad comparison, on the shipped files: stgjax's
+    # "feasible" implies collision-free, KS-feasible (BMW 320i) and on the road
+    feasible = 0
+    for name, (sc, problem) in read_all.items():
+        for planner in ("STG", "MFP"):
+            positions = cr.plan(sc, planner, SMALL)
+            if cr.verdict(positions, sc, SMALL)["feasible"]:
+                feasible += 1
+                theirs = cr.check(cr.solution(positions, sc, problem), problem)
+                assert all(theirs.values()), (name, planner, theirs)
+    assert feasible >= 2  # not vacuous

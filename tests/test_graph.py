@@ -172,3 +172,17 @@ def test_kinematic_rollouts_are_feasible_by_construction(seed, key, d0):
     assert not np.any(np.asarray(_violations(out.positions, sc, SMALL)))
     d = np.asarray(out.positions[:, 1])
     assert np.all(d >= float(sc.d_lower) - 1e-4) and np.all(d <= float(sc.d_upper) + 1e-4)
+
+
+def test_the_steering_narrows_the_lateral_virtual_nodes():
+    # 5 m/s with curvature rate 0.1 / (m s): lateral jerk <= 5^2 * 0.1 = 2.5 m/s^3;
+    # from rest sideways (d_dot = d_ddot = 0) the next d lies within
+    # dt * (0 +- 2.5 dt * dt) = +-0.0025 m (by hand, jerk_limited's formula)
+    limits = stgjax.Limits.create(curvature_rate_max=0.1)
+    sc = stgjax.make_scenario([0.0, 0.0, 5.0, 0.0], limits=limits)
+    state = jnp.asarray([0.0, 0.0, 5.0, 0.0, 0.0, 0.0])
+    _, v_d = graph.virtual_nodes(state, free_constraints(sc), sc, SMALL)
+    np.testing.assert_allclose([v_d.min(), v_d.max()], [-0.0025, 0.0025], rtol=1e-4)
+    free = stgjax.make_scenario([0.0, 0.0, 5.0, 0.0])  # no bound: the acceleration's window
+    _, v_d = graph.virtual_nodes(state, free_constraints(free), free, SMALL)
+    assert float(v_d.max()) > 0.01

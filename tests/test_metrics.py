@@ -68,3 +68,39 @@ def test_speed_above_the_window_is_a_kinematic_violation():
     assert not bool(m.kinematic_ok) and not bool(m.feasible)
     # from the speed at k = 0 to the first step's mean in half a step: 5 / 0.05
     np.testing.assert_allclose(m.max_accel_long, 100.0, rtol=1e-3)
+
+
+def _lateral_pulse(v: float, pulse: float) -> jnp.ndarray:
+    """Driving at v m/s along s; the lateral acceleration is ``pulse`` for the
+    one step k = 10 -> 11 and 0 otherwise (the lateral speed is then held)."""
+    acc = np.zeros(51)
+    acc[11] = pulse  # acc[k]: the change of the step mean speed into step k, over dt
+    d_dot = np.cumsum(acc) * 0.1
+    d = np.concatenate([[0.0], np.cumsum(d_dot[1:]) * 0.1])
+    return jnp.asarray(np.stack([v * T, d], 1), jnp.float32)
+
+
+def test_the_steering_bounds_the_change_of_lateral_acceleration():
+    # curvature rate 0.1 / (m s) at 5 m/s: lateral jerk <= 25 * 0.1 = 2.5 m/s^3,
+    # so the lateral acceleration changes by at most 0.25 m/s^2 per 0.1 s step
+    limits = stgjax.Limits.create(curvature_rate_max=0.1)
+    sc = stgjax.make_scenario([0.0, 0.0, 5.0, 0.0], limits=limits, instantaneous=False)
+    ok = metrics.kinematic_violations(_lateral_pulse(5.0, 0.2), sc, CFG)
+    assert not bool(ok.any())
+    bad = metrics.kinematic_violations(_lateral_pulse(5.0, 0.4), sc, CFG)  # tolerance 0.05
+    # the pulse's rise (into step 11) and fall (into step 12): k -> k+1 at k = 10, 11
+    assert np.flatnonzero(np.asarray(bad)).tolist() == [10, 11]
+    # without a curvature-rate bound (the default) the same pulse is feasible
+    free = stgjax.make_scenario([0.0, 0.0, 5.0, 0.0], instantaneous=False)
+    assert not bool(metrics.kinematic_violations(_lateral_pulse(5.0, 0.4), free, CFG).any())
+
+
+def test_curvature_rate_limit_values():
+    assert np.isinf(float(stgjax.Limits.create().curvature_rate_max))
+    for bad in (0.0, -1.0, float("nan")):
+        try:
+            stgjax.Limits.create(curvature_rate_max=bad)
+        except ValueError as err:
+            assert "curvature_rate_max" in str(err)
+        else:
+            raise AssertionError(f"curvature_rate_max={bad} was accepted")

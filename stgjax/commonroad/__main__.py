@@ -39,8 +39,8 @@ def one(file: Path, planner: str, out: Path) -> dict:
         write(sol, out, name)
         mine = verdict(positions, scenario)
         record.update(
-            scenario=problem.benchmark_id, feasible=mine["feasible"], why=mine["why"],
-            solution=name, commonroad=check(sol, problem), notes=list(problem.notes), error=None,
+            scenario=problem.benchmark_id, **mine, solution=name,
+            commonroad=check(sol, problem), notes=list(problem.notes), error=None,
         )  # fmt: skip
     except Exception as err:  # one file's failure is reported, the others go on
         record.update(error=f"{type(err).__name__}: {err}")
@@ -67,7 +67,7 @@ def markdown(records: list[dict]) -> str:
             lines.append(f"| {Path(r['file']).name} | {r['planner']} | error: {r['error']} |||||")
             continue
         c = r["commonroad"]
-        mine = "yes" if r["feasible"] else f"no ({r['why']})"
+        mine = "yes" if r["feasible"] else f"no ({r['why']}, step {r['step']})"
         yes = lambda b: "yes" if b else "no"  # noqa: E731
         lines.append(
             f"| {r['scenario']} | {r['planner']} | {mine} | {yes(c['collision_free'])} "

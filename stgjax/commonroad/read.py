@@ -19,6 +19,7 @@ from stgjax.core.types import Scenario
 VEHICLE = VehicleType.BMW_320i  # CommonRoad's vehicle type 2
 BEHIND = 60.0  # m of reference path kept behind the ego (for the actors behind it)
 SPACING = 2.0  # m between the reference path's vertices
+SMOOTHING = 4.0  # m, the Gaussian that smooths a recorded centre line
 MAX_POINTS = 512  # the path's padding: every file of one padding shares one compile
 
 
@@ -66,6 +67,25 @@ def resample(xy: np.ndarray, spacing: float = SPACING) -> np.ndarray:
     return np.stack([np.interp(at, s, xy[:, 0]), np.interp(at, s, xy[:, 1])], -1)
 
 
+def smooth(xy: np.ndarray, sigma: float = SMOOTHING) -> np.ndarray:
+    """(P, 2) polyline -> the same line smoothed along its arc length by a
+    Gaussian of ``sigma`` metres [m], sampled every ``SPACING`` / 4 m.
+
+    Recorded maps draw a lane's centre with vertex noise (NGSIM US-101's
+    heading wanders by a few hundredths of a radian within 10 m); a vehicle
+    that follows it exactly must steer faster than its steering rate allows.
+    Smoothing over a few metres moves a highway's centre line by
+    sigma^2 kappa / 2 (a few centimetres at a 200 m radius)."""
+    dense = resample(xy, SPACING / 4)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+    # keep the ends in place: mirror the line through its end points
+    lo, hi = 2 * dense[0] - dense[::-1], 2 * dense[-1] - dense[::-1]
+    ext = np.concatenate([lo[:-1], dense, hi[1:]])
+    s_ext = np.concatenate([-s[::-1][:-1], s, 2 * s[-1] - s[::-1][1:]])
+    w = np.exp(-0.5 * ((s[:, None] - s_ext[None, :]) / sigma) ** 2)
+    return (w @ ext) / w.sum(axis=1, keepdims=True)
+
+
 def _chain(net: Any, first: int, ahead: float) -> tuple[list[int], np.ndarray]:
     """The ego's lanelet, predecessors up to ``BEHIND`` m and successors up to
     ``ahead`` m (the first of each), and their centre line."""
@@ -88,6 +108,20 @@ def _chain(net: Any, first: int, ahead: float) -> tuple[list[int], np.ndarray]:
     return ids, xy
 
 
+def _drop_own_recording(scenario: Any, position: np.ndarray, t0: int) -> list[int]:
+    """Removes from ``scenario`` the dynamic obstacles that are the ego's own
+    recording (some files keep the recorded vehicle the planning problem
+    replaces: its state at the initial step lies within 0.1 m of the ego's);
+    returns their ids."""
+    own = []
+    for ob in list(scenario.dynamic_obstacles):
+        state = ob.state_at_time(t0)
+        if state is not None and np.linalg.norm(_value(state.position) - position) < 0.1:
+            scenario.remove_obstacle(ob)
+            own.append(ob.obstacle_id)
+    return own
+
+
 def _ego_lanelet(net: Any, position: np.ndarray, heading: float) -> int:
     """The lanelet under the ego whose direction is nearest its heading."""
     ids = net.find_lanelet_by_position([position])[0]
@@ -104,9 +138,25 @@ def _ego_lanelet(net: Any, position: np.ndarray, heading: float) -> int:
     return min(ids, key=misalignment)
 
 
-def _lanes(net: Any, ego_lanelet: int, path: frenet.ReferencePath, s0: float, position):
-    """Lane centres' d at the ego's s and their mean width at the ego: the
-    ego's lanelet and those beside it in the same direction."""
+def _frenet_line(xy: np.ndarray, path: frenet.ReferencePath) -> np.ndarray:
+    """(P, 2) Cartesian polyline -> its (Q, 2) (s, d) on ``path``, resampled and
+    padded to ``MAX_POINTS`` first so that every call shares one compile."""
+    xy = resample(xy)[:MAX_POINTS]
+    padded = np.concatenate([xy, np.repeat(xy[-1:], MAX_POINTS - len(xy), 0)])
+    return np.asarray(frenet.to_frenet(jnp.asarray(padded, jnp.float32), path))[: len(xy)]
+
+
+def _at(sd: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """d of a Frenet line at ``s`` (held beyond its ends)."""
+    order = np.argsort(sd[:, 0])
+    return np.interp(s, sd[order, 0], sd[order, 1])
+
+
+def _lanes(net: Any, ego_lanelet: int, path: frenet.ReferencePath, s0: float, reach: float):
+    """The road beside the ego: lane centres' d at the ego's s, their mean
+    width there, and the road's (right, left) edges, the narrowest over
+    [s0 - 10, s0 + reach] m (the outer lanelets' bounds), from the ego's
+    lanelet and those beside it in the same direction."""
     lane = net.find_lanelet_by_id(ego_lanelet)
     found = [lane]
     for side, same in (
@@ -119,16 +169,18 @@ def _lanes(net: Any, ego_lanelet: int, path: frenet.ReferencePath, s0: float, po
             if cur in found:
                 break
             found.append(cur)
-    centres, widths = [], []
-    for la in found:
-        xy = resample(la.center_vertices)[:MAX_POINTS]
-        padded = np.concatenate([xy, np.repeat(xy[-1:], MAX_POINTS - len(xy), 0)])  # one compile
-        sd = np.asarray(frenet.to_frenet(jnp.asarray(padded, jnp.float32), path))[: len(xy)]
-        order = np.argsort(sd[:, 0])
-        centres.append(float(np.interp(s0, sd[order, 0], sd[order, 1])))
-        k = int(np.argmin(np.linalg.norm(la.center_vertices - position, axis=1)))
-        widths.append(float(np.linalg.norm(la.left_vertices[k] - la.right_vertices[k])))
-    return np.sort(np.asarray(centres)), float(np.mean(widths))
+    centres = [float(_at(_frenet_line(la.center_vertices, path), s0)) for la in found]
+    lefts = [_frenet_line(la.left_vertices, path) for la in found]
+    rights = [_frenet_line(la.right_vertices, path) for la in found]
+    widths = [float(_at(lo, s0) - _at(ri, s0)) for lo, ri in zip(lefts, rights, strict=True)]
+
+    def narrowest(sd: np.ndarray, pick: Any) -> float:
+        inside = np.linspace(max(s0 - 10.0, sd[:, 0].min()), min(s0 + reach, sd[:, 0].max()), 64)
+        return float(pick(_at(sd, inside)))
+
+    left = narrowest(lefts[int(np.argmax(centres))], np.min)
+    right = narrowest(rights[int(np.argmin(centres))], np.max)
+    return np.sort(np.asarray(centres)), float(np.mean(widths)), (right, left)
 
 
 def _speed_limit(net: Any, ids: list[int]) -> float | None:
@@ -204,13 +256,19 @@ def read(
     net = cr.lanelet_network
     first = _ego_lanelet(net, position, heading)
     ids, centre = _chain(net, first, ahead=max(v0, 10.0) * horizon * dt * 1.5 + 50.0)
-    path = frenet.ReferencePath.from_polyline(resample(centre), max_points=MAX_POINTS)
+    path = frenet.ReferencePath.from_polyline(resample(smooth(centre)), max_points=MAX_POINTS)
     s0, d0 = (float(x) for x in frenet.to_frenet(jnp.asarray(position, jnp.float32), path))
     rel = heading - float(frenet.heading(jnp.float32(s0), path))
-    centres, width = _lanes(net, first, path, s0, position)
+    reach = max(v0, 10.0) * horizon * dt
+    centres, width, edges = _lanes(net, first, path, s0, reach)
     notes = []
+    for own in _drop_own_recording(cr, position, int(init.time_step)):
+        notes.append(f"obstacle {own} is the ego's own recording: removed")
     v_max = _speed_limit(net, ids)
-    limits = stgjax.Limits.create() if v_max is None else stgjax.Limits.create(v_max=v_max)
+    vd = VehicleDynamics.KS(VEHICLE).parameters
+    # the steering rate over the wheelbase bounds the rate of the path's curvature
+    steer = dict(curvature_rate_max=float(vd.steering.v_max) / float(vd.a + vd.b))
+    limits = stgjax.Limits.create(**steer, **({} if v_max is None else dict(v_max=v_max)))
     if v0 > float(limits.v_max):
         notes.append(f"the ego starts at {v0:.2f} m/s, above the limit {float(limits.v_max):.2f}")
     xy, yaw, speed, valid, size = _actors(cr, int(init.time_step), horizon, dt)
@@ -222,7 +280,6 @@ def read(
     keep = [j for j in np.argsort(near) if np.isfinite(near[j])][:max_actors]
     s_heading = np.asarray(frenet.heading(jnp.asarray(sd[..., 0], jnp.float32), path))
     s_speed = speed * np.cos(yaw - s_heading)
-    vd = VehicleDynamics.KS(VEHICLE).parameters
     meta = dict(source="commonroad", benchmark_id=str(cr.scenario_id), file=str(file))
     scenario = stgjax.make_scenario(
         ego=[s0, d0, v0 * np.cos(rel), v0 * np.sin(rel)],
@@ -234,6 +291,7 @@ def read(
         ego_size=(vd.l, vd.w),
         lane_centers=centres,
         lane_width=width,
+        road_edges=edges,
         limits=limits,
         reference_path=path,
         horizon=horizon,

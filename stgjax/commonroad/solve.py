@@ -35,7 +35,7 @@ from commonroad_dc.feasibility.vehicle_dynamics import VehicleDynamics
 import stgjax
 from stgjax.baselines import mfp_plan
 from stgjax.commonroad.read import VEHICLE, Problem
-from stgjax.core import frenet
+from stgjax.core import frenet, metrics
 from stgjax.core.config import PlannerConfig
 from stgjax.core.types import Scenario
 
@@ -55,26 +55,44 @@ def plan(
 
 
 def verdict(positions: np.ndarray, scenario: Scenario, cfg: PlannerConfig | None = None) -> dict:
-    """stgjax's feasibility of a plan, and the first rule it breaks ("why"):
-    a collision, a kinematic or road limit, or a lead's safe distance."""
+    """stgjax's feasibility of a plan: ``feasible``, the first rule it breaks
+    (``why``: one of ``metrics.RULES``) and the first step k of k -> k+1 where
+    it does (``step``)."""
     cfg = PlannerConfig() if cfg is None else cfg
-    m = stgjax.evaluate(jnp.asarray(positions, jnp.float32), scenario, cfg)
-    why = None
-    if bool(m.collision):
-        why = "collision"
-    elif not bool(m.kinematic_ok):
-        why = "kinematic or road limit"
-    elif not bool(m.keeps_distance):
-        why = "into a lead's safe distance"
-    return dict(feasible=bool(m.feasible), why=why)
+    why, step = metrics.explain(positions, scenario, cfg)
+    return dict(feasible=why is None, why=why, step=step)
+
+
+def _rear_axle(
+    xy: np.ndarray, dt: float, yaw0: float, b: float, substeps: int = 20
+) -> tuple[np.ndarray, np.ndarray]:
+    """The heading [rad] and rear-axle speed [m/s] at each of the (P, 2)
+    centre points of a kinematic single-track vehicle, whose rear axle lies
+    ``b`` behind its centre and moves along its heading (no slip there).
+
+    The centre then moves at c' = v u + b yaw' u_perp (u the heading's unit
+    vector), so yaw' = (c' . u_perp) / b, integrated from ``yaw0`` with the
+    centre's step velocities, and v = c' . u."""
+    vel = np.diff(xy, axis=0) / dt
+    yaw = np.empty(len(xy))
+    yaw[0] = yaw0
+    for k, (vx, vy) in enumerate(vel):
+        y = yaw[k]
+        for _ in range(substeps):
+            y += (-vx * np.sin(y) + vy * np.cos(y)) / b * (dt / substeps)
+        yaw[k + 1] = y
+    at = np.concatenate([vel[:1], 0.5 * (vel[1:] + vel[:-1]), vel[-1:]])  # at each point
+    speed = at[:, 0] * np.cos(yaw) + at[:, 1] * np.sin(yaw)
+    return yaw, speed
 
 
 def _ks_states(
     positions: np.ndarray, scenario: Scenario, problem: Problem, dt: float
 ) -> list[KSState]:
     """KS states of the plan at the scenario's own time step: the centre's
-    position, the orientation of the motion, the speed and the steering
-    angle of the yaw rate (atan(wheelbase * yaw rate / speed))."""
+    position, the heading of the rear axle's motion, the rear axle's speed
+    and the steering angle of the yaw rate (atan(wheelbase * yaw rate /
+    speed))."""
     xy = np.asarray(
         frenet.to_cartesian(jnp.asarray(positions, jnp.float32), scenario.reference_path)
     )
@@ -83,20 +101,12 @@ def _ks_states(
         problem.planning_problem_id
     ].initial_state
     xy[0] = np.asarray(init.position, np.float64)  # the solution starts where the problem does
-    step = xy[2:] - xy[:-2]
-    yaw = np.concatenate(
-        [[float(init.orientation)], np.arctan2(step[:, 1], step[:, 0]),
-         [np.arctan2(*(xy[-1] - xy[-2])[::-1])]]
-    )  # fmt: skip
-    yaw = np.unwrap(yaw)
-    speed = np.concatenate(
-        [[float(init.velocity)], np.linalg.norm(step, axis=1) / (2 * dt),
-         [np.linalg.norm(xy[-1] - xy[-2]) / dt]]
-    )  # fmt: skip
     p = VehicleDynamics.KS(VEHICLE).parameters
+    yaw, speed = _rear_axle(xy, dt, float(init.orientation), float(p.b))
+    speed[0] = float(init.velocity)
     steer = np.arctan((p.a + p.b) * np.gradient(yaw, dt) / np.maximum(speed, 0.5))
     steer = np.clip(steer, p.steering.min, p.steering.max)
-    steer[0] = 0.0
+    steer[0] = 0.0  # the problem's initial state has no steering angle
     every = int(round(problem.scenario.dt / dt))
     if not np.isclose(every * dt, problem.scenario.dt):
         raise ValueError(

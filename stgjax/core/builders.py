@@ -114,6 +114,17 @@ def _road(lane_centers, lane_width, task, max_lanes: int) -> tuple[np.ndarray, f
     return lane_centers, lane_width, task
 
 
+def _edges(road_edges, lane_centers: np.ndarray, lane_width: float) -> tuple[float, float]:
+    """``make_scenario``'s (right, left) road edges [m], by default the outer
+    lanes' edges."""
+    if road_edges is None:
+        return lane_centers.min() - lane_width / 2, lane_centers.max() + lane_width / 2
+    right, left = as_array("road_edges", road_edges, (2,))
+    if not right < left:
+        raise ValueError(f"road_edges={tuple(road_edges)} must be (right, left), right < left [m]")
+    return right, left
+
+
 def _check_steps(horizon: Any, dt: Any, instantaneous: Any, max_actors: int) -> None:
     """``make_scenario``'s horizon, time step, speed meaning and padding."""
     if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon <= 0:
@@ -140,6 +151,7 @@ def make_scenario(
     ego_size: Sequence[float] = DEFAULT_CAR_SIZE,
     lane_centers: Sequence[float] = (-3.2, 0.0, 3.2),
     lane_width: float = 3.2,
+    road_edges: Sequence[float] | None = None,
     limits: Limits | None = None,
     task: str | int = "DTT",
     reference_path: frenet.ReferencePath | np.ndarray | None = None,
@@ -166,6 +178,8 @@ def make_scenario(
       ego_accel: (2,) initial (s_ddot, d_ddot) [m/s^2]; ego_size: (2,) [m].
       lane_centers: d of every lane centre [m]; the road spans the lanes'
         outer edges. lane_width: [m].
+      road_edges: (2,) the road's (right, left) edges in d [m] where a map
+        knows them; default the outer lanes' edges.
       limits: Routine 1 parameters; ``Limits.create()`` by default.
       task: "DTT" / "FSPS" or 0 / 1.
       reference_path: a ``frenet.ReferencePath`` or a (P, 2) Cartesian
@@ -196,18 +210,15 @@ def make_scenario(
     ego_accel = as_array("ego_accel", ego_accel, (2,))
     ego_size = as_array("ego_size", ego_size, (2,))
     lane_centers, lane_width, task = _road(lane_centers, lane_width, task, max_lanes)
-    if limits is None:
-        limits = Limits.create()
+    limits = Limits.create() if limits is None else limits
     reference_path = as_path(reference_path)
     if recorded is None:
         rec, rec_valid = np.repeat(ego[None, :2], n1, axis=0), False
     else:
         rec, rec_valid = as_array("recorded", recorded, (n1, 2)), True
 
-    half = lane_width / 2
-    d_lower = lane_centers.min() - half + ego_size[1] / 2
-    d_upper = lane_centers.max() + half - ego_size[1] / 2
-
+    right, left = _edges(road_edges, lane_centers, lane_width)
+    d_lower, d_upper = right + ego_size[1] / 2, left - ego_size[1] / 2
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     scenario = Scenario(
         ego=f32(ego),

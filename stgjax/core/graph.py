@@ -23,7 +23,7 @@ import numpy as np
 
 from stgjax.core.behavior import Constraints, speed_window
 from stgjax.core.config import PlannerConfig
-from stgjax.core.types import FSPS, Scenario
+from stgjax.core.types import FSPS, Limits, Scenario
 
 REL_ACTOR_EGO, REL_EGO_ACTOR, REL_EGO_VS, REL_EGO_VD, REL_VS_VS, REL_VD_VD = range(6)
 N_RELATIONS = 6
@@ -175,6 +175,17 @@ def lateral_window(
     return jnp.where(empty, toward, lo), jnp.where(empty, toward, hi)
 
 
+def steering_jerk(s_dot: jax.Array, limits: Limits) -> jax.Array:
+    """The lateral jerk the vehicle's steering allows at forward speed
+    ``s_dot`` [m/s^3]: v^2 ``limits.curvature_rate_max`` (a path's curvature
+    kappa gives lateral acceleration v^2 kappa; at a steady speed its rate is
+    v^2 dkappa/dt), with v at least ``SWING_FLOOR``; inf without a bound."""
+    v = jnp.maximum(s_dot, SWING_FLOOR)
+    bounded = jnp.isfinite(limits.curvature_rate_max)
+    rate = jnp.where(bounded, limits.curvature_rate_max, 0.0)  # no inf * 0 in the gradient
+    return jnp.where(bounded, v * v * rate, jnp.inf)
+
+
 def jerk_limited(
     lo: jax.Array, hi: jax.Array, v: jax.Array, a: jax.Array, jerk_max: jax.Array, dt: float
 ) -> tuple[jax.Array, jax.Array]:
@@ -202,7 +213,9 @@ def virtual_nodes(
     d + t_s [lo, hi] of ``lateral_window``, narrowed by ``jerk_limited`` to
     ``cfg.jerk_max`` in DTT (doubled while Routine 1 has doubled a limit, an
     actor being inside the safety gap); the jerk bound is a comfort preference,
-    never allowed to break a speed, acceleration or road limit.
+    never allowed to break a speed, acceleration or road limit. The lateral
+    window is also narrowed to the steering's jerk (``steering_jerk``) in
+    every task.
 
     Args:
       state: (6,) (s, d, s_dot, d_dot, s_ddot, d_ddot) at step k [m, m/s, m/s^2];
@@ -240,7 +253,11 @@ def virtual_nodes(
             # overshoot, so FSPS plans have no jerk bound.
             jerk = jnp.where(scenario.task == FSPS, jnp.inf, jerk)
             v_lo, v_hi = jerk_limited(v_lo, v_hi, s_dot, s_ddot, jerk, dt)
-            vd_lo, vd_hi = jerk_limited(vd_lo, vd_hi, d_dot, d_ddot, jerk, dt)
+        else:
+            jerk = jnp.inf
+        # the steering's bound applies in every task
+        jerk_d = jnp.minimum(jerk, steering_jerk(s_dot, scenario.limits))
+        vd_lo, vd_hi = jerk_limited(vd_lo, vd_hi, d_dot, d_ddot, jerk_d, dt)
         s_min, s_max = s + v_lo * dt, s + v_hi * dt
         d_min, d_max = d + vd_lo * dt, d + vd_hi * dt
     frac = jnp.linspace(0.0, 1.0, n_v)  # eqs. (7), (9), (10): equal spacing

@@ -80,7 +80,8 @@ def collisions(positions: jax.Array, scenario: Scenario) -> jax.Array:
 
 
 def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> jax.Array:
-    """(N,) bool, step k -> k+1 breaks a speed, acceleration or road limit.
+    """(N,) bool, step k -> k+1 breaks a speed, acceleration, steering or
+    road limit.
 
     Routine 1's limits jump where a gap crosses a safe distance (inside it,
     the lead's speed caps the window and braking may double), so within
@@ -111,7 +112,7 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
             lat_bad |= jnp.abs(v_next[1]) > slowest + tol.speed
         return speed_bad | long_bad | lat_bad
 
-    def step(pos, v, act, spd, val, v_next, a_next, reach_dt, pos_next):
+    def step(pos, v, a, act, spd, val, v_next, a_next, reach_dt, pos_next):
         # bad only if bad at every slack: the gaps as they are, either side of a
         # safe distance's edge, and the planner's own gaps (shorter by the margin)
         slacks = (0.0, tol.gap, -tol.gap) + ((-cfg.safety_margin,) if cfg.safety_margin else ())
@@ -119,11 +120,15 @@ def kinematic_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerC
             jnp.logical_and,
             (bad(pos, v, act, spd, val, v_next, a_next, reach_dt, x) for x in slacks),
         )
-        return limits_bad | off_road(pos_next, v_next, scenario, tol.road)
+        # the steering: the lateral acceleration changes by at most its jerk
+        jerk = graph.steering_jerk(v[0], scenario.limits)
+        steering_bad = jnp.abs(a_next[1] - a[1]) > jerk * cfg.dt + tol.accel
+        return limits_bad | steering_bad | off_road(pos_next, v_next, scenario, tol.road)
 
     return jax.vmap(step)(
         positions[:-1],
         vel[:-1],
+        acc[:-1],
         scenario.actors[:-1],
         scenario.actor_speed[:-1],
         scenario.actor_valid[:-1],

@@ -47,6 +47,10 @@ DEFAULT_MAX_LANES = 6
 S_LIMIT = 16384.0
 
 
+# Limits that may be inf: no bound
+UNBOUNDED = ("curvature_rate_max",)
+
+
 @flax.struct.dataclass
 class Limits:
     """Safety, comfort and road-regulation parameters of Routine 1 (scalars, float32).
@@ -68,6 +72,13 @@ class Limits:
         events' braking).
       s_stop: the standstill gap of the safe distance [m]: SUMO reports a
         collision below a vehicle's minGap (2.5 m by default), plus 0.5 m.
+      curvature_rate_max: how fast the vehicle can change the curvature of
+        its path [1/(m s)]: a single-track vehicle's steering rate over its
+        wheelbase (about 0.4 rad/s / 2.6 m = 0.155 for a passenger car). At
+        speed v it bounds the lateral jerk by v^2 curvature_rate_max, which
+        binds at low speed. inf (the default): no bound, as for SUMO's
+        vehicles, which have no steering; a world that knows its vehicle's
+        steering sets it (``stgjax.commonroad`` from the vehicle model).
     """
 
     v_max: jax.Array
@@ -80,6 +91,7 @@ class Limits:
     a_brake: jax.Array
     a_brake_lead: jax.Array
     s_stop: jax.Array
+    curvature_rate_max: jax.Array
 
     @classmethod
     def create(
@@ -94,6 +106,7 @@ class Limits:
         a_brake: float = 8.0,
         a_brake_lead: float = 8.0,
         s_stop: float = 3.0,
+        curvature_rate_max: float = float("inf"),
     ) -> Limits:
         """Validated limits; ``v_rec`` defaults to ``v_max``."""
         v_rec = v_max if v_rec is None else v_rec
@@ -108,13 +121,14 @@ class Limits:
             a_brake=a_brake,
             a_brake_lead=a_brake_lead,
             s_stop=s_stop,
+            curvature_rate_max=curvature_rate_max,
         )
         for name, value in values.items():
-            if not np.isfinite(value):
+            if np.isnan(value) or (not np.isfinite(value) and name not in UNBOUNDED):
                 raise ValueError(f"limits.{name}={value} must be finite")
             if value < 0:
                 raise ValueError(f"limits.{name}={value} must be >= 0")
-        for name in ("v_max", "a_max_long", "a_max_lat", "a_brake", "a_brake_lead"):
+        for name in ("v_max", "a_max_long", "a_max_lat", "a_brake", "a_brake_lead", *UNBOUNDED):
             if values[name] <= 0:
                 raise ValueError(f"limits.{name}={values[name]} must be > 0")
         if v_min > v_max:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from stgjax.core.types import LIMIT_FIELDS, MIN_MAX_ACTORS, S_LIMIT, TASKS, Scenario
+from stgjax.core.types import LIMIT_FIELDS, MIN_MAX_ACTORS, S_LIMIT, TASKS, UNBOUNDED, Scenario
 
 
 def scenario(sc: Scenario) -> None:
@@ -158,7 +158,10 @@ def limits(sc: Scenario) -> None:
         raise ValueError("Scenario.limits.v_min exceeds limits.v_max: swap them")
     for name in LIMIT_FIELDS:
         value = getattr(lim, name)
-        if not np.all(np.isfinite(value)) or np.any(value < 0):
+        if name in UNBOUNDED:
+            if np.any(np.isnan(value)) or np.any(value <= 0):
+                raise ValueError(f"Scenario.limits.{name} must be > 0 (inf: no bound)")
+        elif not np.all(np.isfinite(value)) or np.any(value < 0):
             raise ValueError(f"Scenario.limits.{name} must be finite and >= 0")
     if not np.all(np.isin(np.asarray(sc.task), list(TASKS.values()))):
         raise ValueError("Scenario.task must be 0 (DTT) or 1 (FSPS)")
