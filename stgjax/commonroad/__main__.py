@@ -73,6 +73,14 @@ def markdown(records: list[dict]) -> str:
             f"| {r['scenario']} | {r['planner']} | {mine} | {yes(c['collision_free'])} "
             f"| {yes(c['kinematic'])} | {yes(c['on_road'])} | {yes(agree(r))} |"
         )
+    done = [r for r in records if not r.get("error")]
+    wrong = sum(r["feasible"] and not all(r["commonroad"].values()) for r in done)
+    both = sum(r["feasible"] and all(r["commonroad"].values()) for r in done)
+    lines += [
+        "",
+        f"Plans stgjax calls feasible that CommonRoad rejects: {wrong} of {len(done)}; "
+        f"feasible by both: {both}.",
+    ]
     return "\n".join(lines) + "\n"
 
 
