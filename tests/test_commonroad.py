@@ -201,3 +201,37 @@ def test_every_plan_stgjax_calls_feasible_passes_commonroads_checks(read_all):
                 theirs = cr.check(cr.solution(positions, sc, problem), problem)
                 assert all(theirs.values()), (name, planner, theirs)
     assert feasible >= 2  # not vacuous
+
+
+def test_collisions_tell_a_recorded_follower_from_the_egos_own(read_all):
+    # US-101 4_1 is congested: an ego that stops where it starts is run into
+    # by the recorded car behind it (which followed the recorded ego); one that
+    # drives at three times its speed runs into the car ahead
+    from stgjax.commonroad.drive import collisions
+
+    sc, problem = read_all["USA_US101-4_1_T-1"]
+    s0, d0, v = (float(x) for x in sc.ego[:3])
+    t = np.arange(51) * 0.1
+    stopped = np.stack([np.full_like(t, s0), np.full_like(t, d0)], -1)
+    found = collisions(cr.solution(stopped, sc, problem), problem)
+    assert found and all(c["behind"] for c in found)
+    fast = np.stack([s0 + 3 * v * t, np.full_like(t, d0)], -1)
+    found = collisions(cr.solution(fast, sc, problem), problem)
+    assert found and not found[0]["behind"]
+    assert [c["time_step"] for c in found] == sorted(c["time_step"] for c in found)
+
+
+@pytest.mark.slow
+def test_a_closed_loop_along_a_recording():
+    f = DATA / "DEU_A9-3_1_T-1.xml"
+    sc, problem = cr.read(f, duration=3.0)
+    d = cr.drive(sc, problem, "MFP", duration=3.0)
+    run = d.run
+    assert len(run.positions) == 31  # 3 s at the planner's 0.1 s
+    np.testing.assert_allclose(run.positions[0], np.asarray(sc.ego[:2]), atol=1e-6)
+    # the file's step is 0.2 s: decisions every 0.4 s, where a solution step starts
+    assert run.replans.tolist() == list(range(0, 30, 4))
+    states = d.solution.planning_problem_solutions[0].trajectory.state_list
+    assert len(states) == 16  # 3 s at the file's 0.2 s, and the start
+    assert d.commonroad["kinematic"] and not d.ego_caused
+    assert d.commonroad["collision_free"] == (not d.collisions)

@@ -11,14 +11,17 @@ trajectory of a named vehicle: position, orientation, speed, steering angle)
 and ``check`` runs CommonRoad's collision, kinematic-feasibility and
 road-boundary checks on it, beside stgjax's own verdict.
 
-Lanes keep one width and one offset along s (the mean at the ego's
-position): a lane that narrows or bends away from the reference path within
-the horizon is approximated, and stgjax's road test is then only as good as
-that approximation; CommonRoad's checker sees the real map.
+``drive`` drives the ego in closed loop along the recording (the recorded
+traffic replays and does not react) and checks the executed trajectory.
 
-``python -m stgjax.commonroad FILE... --planners STG,MFP --out DIR`` runs it
-over files. Needs the ``commonroad`` extra (docs/installation.md says how to
-install it next to ``dev``).
+Lanes keep one offset along s (at the ego's position) and the road its
+narrowest edges over the plan's reach (the outer lanelets' bounds): a lane
+that bends away from the reference path within the horizon is approximated;
+CommonRoad's checker sees the real map.
+
+``python -m stgjax.commonroad FILE... --planners STG,MFP --out DIR
+[--closed-loop SECONDS]`` runs it over files. Needs the ``commonroad``
+extra (docs/installation.md says how to install it next to ``dev``).
 """
 
 from __future__ import annotations
@@ -33,7 +36,10 @@ from stgjax import extras
 
 extras.need("commonroad", "stgjax.commonroad")
 
+from stgjax.commonroad.drive import Drive, drive
 from stgjax.commonroad.read import VEHICLE, Problem, read
 from stgjax.commonroad.solve import check, plan, solution, verdict, write
 
-__all__ = ["VEHICLE", "Problem", "check", "plan", "read", "solution", "verdict", "write"]
+__all__ = [
+    "VEHICLE", "Drive", "Problem", "check", "drive", "plan", "read", "solution", "verdict", "write",
+]  # fmt: skip

@@ -4,9 +4,13 @@ every plan with CommonRoad's own tools.
 For each file and planner: the plan, its CommonRoad solution
 (``DIR/<benchmark id>-<planner>.xml``, KS states of the BMW 320i, vehicle
 type 2), stgjax's verdict and CommonRoad's (collision, kinematic
-feasibility, road boundary). Writes ``DIR/results.json`` (one record per
-plan, written as each ends, atomically) and ``DIR/results.md``; a file that
-fails to read or plan is reported and the others go on.
+feasibility, road boundary). With ``--closed-loop`` also a closed loop
+along the recording (``drive``): its executed trajectory as a solution
+(``<benchmark id>-<planner>-closed.xml``), CommonRoad's verdicts on it and
+its collisions, a recorded follower's from behind apart. Writes
+``DIR/results.json`` (one record per plan, written as each ends,
+atomically) and ``DIR/results.md``; a file that fails to read or plan is
+reported and the others go on.
 """
 
 from __future__ import annotations
@@ -22,13 +26,28 @@ import time
 from pathlib import Path
 
 from stgjax.bench import cli
-from stgjax.commonroad import check, plan, read, solution, verdict, write
+from stgjax.commonroad import check, drive, plan, read, solution, verdict, write
 from stgjax.commonroad.solve import PLANNERS
 from stgjax.core import atomic
 
 
-def one(file: Path, planner: str, out: Path) -> dict:
-    """One (file, planner) record of ``results.json``."""
+def closed(file: Path, planner: str, out: Path, duration: float) -> dict:
+    """The ``closed_loop`` part of a record: the drive along the recording."""
+    scenario, problem = read(file, duration=duration)
+    d = drive(scenario, problem, planner, duration=duration)
+    name = f"{problem.benchmark_id}-{planner}-closed.xml"
+    write(d.solution, out, name)
+    run = d.run
+    return dict(
+        steps=len(run.positions) - 1, ended=run.ended, solution=name, commonroad=d.commonroad,
+        collisions=d.collisions, ego_caused=d.ego_caused, decisions=len(run.replans),
+        failsafe=int(run.failsafe.sum()),
+    )  # fmt: skip
+
+
+def one(file: Path, planner: str, out: Path, duration: float | None = None) -> dict:
+    """One (file, planner) record of ``results.json``; with ``duration`` [s]
+    also its closed loop."""
     t0 = time.perf_counter()
     record: dict = dict(file=str(file), planner=planner)
     try:
@@ -42,6 +61,8 @@ def one(file: Path, planner: str, out: Path) -> dict:
             scenario=problem.benchmark_id, **mine, solution=name,
             commonroad=check(sol, problem), notes=list(problem.notes), error=None,
         )  # fmt: skip
+        if duration is not None:
+            record["closed_loop"] = closed(file, planner, out, duration)
     except Exception as err:  # one file's failure is reported, the others go on
         record.update(error=f"{type(err).__name__}: {err}")
     record["wall_s"] = time.perf_counter() - t0
@@ -81,6 +102,26 @@ def markdown(records: list[dict]) -> str:
         f"Plans stgjax calls feasible that CommonRoad rejects: {wrong} of {len(done)}; "
         f"feasible by both: {both}.",
     ]
+    loops = [r for r in done if "closed_loop" in r]
+    if loops:
+        lines += [
+            "",
+            "Closed loop along the recording (the executed trajectory, checked by CommonRoad):",
+            "",
+            "| scenario | planner | steps | ended | decisions (fail-safe) | collision-free "
+            "| collisions from behind | ego-caused | KS-feasible | on road |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in loops:
+            c = r["closed_loop"]
+            yes = lambda b: "yes" if b else "no"  # noqa: E731
+            behind = sum(x["behind"] for x in c["collisions"])
+            lines.append(
+                f"| {r['scenario']} | {r['planner']} | {c['steps']} | {c['ended']} "
+                f"| {c['decisions']} ({c['failsafe']}) | {yes(c['commonroad']['collision_free'])} "
+                f"| {behind} | {yes(c['ego_caused'])} | {yes(c['commonroad']['kinematic'])} "
+                f"| {yes(c['commonroad']['on_road'])} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -89,6 +130,10 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("files", nargs="+", help="CommonRoad scenario files (.xml)")
     ap.add_argument("--planners", default="STG,MFP", help="comma list of STG, MFP")
     ap.add_argument("--out", default="results/commonroad", help="solutions and results folder")
+    ap.add_argument(
+        "--closed-loop", type=float, default=None, metavar="SECONDS",
+        help="also drive each recording in closed loop for up to SECONDS (replanning every 0.5 s)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     args.planners = list(dict.fromkeys(p.strip() for p in args.planners.split(",") if p.strip()))
     if not args.planners or any(p not in PLANNERS for p in args.planners):
@@ -106,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     records = []
     for f in args.files:
         for p in args.planners:
-            records.append(one(Path(f), p, out))
+            records.append(one(Path(f), p, out, args.closed_loop))
             r = records[-1]
             status = r["error"] or f"stgjax {r['feasible']}, CommonRoad {r['commonroad']}"
             print(f"{Path(f).name} {p}: {status}", flush=True)

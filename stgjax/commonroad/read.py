@@ -86,26 +86,43 @@ def smooth(xy: np.ndarray, sigma: float = SMOOTHING) -> np.ndarray:
     return (w @ ext) / w.sum(axis=1, keepdims=True)
 
 
-def _chain(net: Any, first: int, ahead: float) -> tuple[list[int], np.ndarray]:
-    """The ego's lanelet, predecessors up to ``BEHIND`` m and successors up to
-    ``ahead`` m (the first of each), and their centre line."""
-    ids, back = [first], 0.0
+def _chain(
+    net: Any, first: int, position: np.ndarray, ahead: float
+) -> tuple[list[int], np.ndarray]:
+    """The ego's lanelet with predecessors up to ``BEHIND`` m behind the ego
+    and successors up to ``ahead`` m ahead of it (the first of each): their
+    ids and centre line."""
     lanelet = net.find_lanelet_by_id(first)
+    into = float(
+        lanelet.distance[np.argmin(np.linalg.norm(lanelet.center_vertices - position, axis=1))]
+    )
+    ids, back = [first], into
     while lanelet.predecessor and back < BEHIND:
         lanelet = net.find_lanelet_by_id(lanelet.predecessor[0])
         if lanelet.lanelet_id in ids:
             break
         ids.insert(0, lanelet.lanelet_id)
         back += lanelet.distance[-1]
-    lanelet, on = net.find_lanelet_by_id(first), net.find_lanelet_by_id(first).distance[-1]
+    lanelet = net.find_lanelet_by_id(first)
+    on = float(lanelet.distance[-1]) - into
     while lanelet.successor and on < ahead:
         lanelet = net.find_lanelet_by_id(lanelet.successor[0])
         if lanelet.lanelet_id in ids:
             break
         ids.append(lanelet.lanelet_id)
         on += lanelet.distance[-1]
-    xy = np.concatenate([net.find_lanelet_by_id(i).center_vertices for i in ids])
-    return ids, xy
+    return ids, np.concatenate([net.find_lanelet_by_id(i).center_vertices for i in ids])
+
+
+def _window(line: np.ndarray, position: np.ndarray, ahead: float) -> np.ndarray:
+    """The part of a (P, 2) path of vertices ``SPACING`` apart from ``BEHIND``
+    m behind the vertex nearest ``position`` to ``ahead`` m ahead of it, at
+    most ``MAX_POINTS`` vertices (a longer path ends there: a closed loop's
+    "end of road")."""
+    k = int(np.argmin(np.linalg.norm(line - position, axis=1)))
+    lo = max(0, k - int(np.ceil(BEHIND / SPACING)))
+    hi = k + int(np.ceil(ahead / SPACING)) + 1
+    return line[lo:hi][:MAX_POINTS]
 
 
 def _drop_own_recording(scenario: Any, position: np.ndarray, t0: int) -> list[int]:
@@ -226,6 +243,35 @@ def _actors(scenario: Any, t0: int, horizon: int, dt: float) -> tuple[np.ndarray
     return xy, yaw, speed, valid, size
 
 
+def tracks(
+    scenario: Any, path: frenet.ReferencePath, t0: int, steps: int, dt: float
+) -> tuple[np.ndarray, ...]:
+    """Every obstacle's recorded track on ``path`` from the file's time step
+    ``t0``, resampled to ``dt`` [s] (``_actors``): (steps+1, M, 2) Frenet
+    centres [m], (steps+1, M) speed along s [m/s], (steps+1, M) valid (recorded
+    then, and within the path's length: gaps and the ends are invalid), (M, 2)
+    size [m] and (M,) obstacle ids."""
+    xy, yaw, speed, valid, size = _actors(scenario, t0, steps, dt)
+    sd = np.asarray(frenet.to_frenet(jnp.asarray(xy, jnp.float32), path), np.float64)
+    valid &= (sd[..., 0] > 0.0) & (sd[..., 0] < float(path.length))
+    s_heading = np.asarray(frenet.heading(jnp.asarray(sd[..., 0], jnp.float32), path))
+    along = np.where(valid, speed * np.cos(yaw - s_heading), 0.0)
+    ids = np.asarray(
+        [ob.obstacle_id for ob in [*scenario.dynamic_obstacles, *scenario.static_obstacles]], int
+    )
+    return np.where(valid[..., None], sd, 0.0), along, valid, size, ids
+
+
+def recording_steps(scenario: Any, t0: int, dt: float) -> int:
+    """How many steps of ``dt`` [s] the file's obstacles are recorded for
+    after its time step ``t0``."""
+    last = max(
+        (ob.prediction.final_time_step for ob in scenario.dynamic_obstacles if ob.prediction),
+        default=t0,
+    )
+    return int(np.floor((last - t0) * scenario.dt / dt + 1e-9))
+
+
 def read(
     file: str | Path,
     *,
@@ -233,12 +279,15 @@ def read(
     dt: float = 0.1,
     max_actors: int = 24,
     planning_problem_id: int | None = None,
+    duration: float = 0.0,
 ) -> tuple[Scenario, Problem]:
     """A CommonRoad file's planning problem as a ``Scenario`` (instantaneous
     initial speed) and the ``Problem`` that writes and checks its solutions.
 
     Actors are the ``max_actors`` obstacles nearest the ego over the horizon
     whose centre lies on the road (within a lane width of the outer lanes).
+    ``duration`` [s]: how long a closed loop drives along the recording
+    (``drive``); the reference path reaches that much farther.
 
     Raises:
       ValueError: the file's planning problem cannot be read as a lane-based
@@ -255,8 +304,10 @@ def read(
     v0, a0 = float(init.velocity), float(getattr(init, "acceleration", 0.0) or 0.0)
     net = cr.lanelet_network
     first = _ego_lanelet(net, position, heading)
-    ids, centre = _chain(net, first, ahead=max(v0, 10.0) * horizon * dt * 1.5 + 50.0)
-    path = frenet.ReferencePath.from_polyline(resample(smooth(centre)), max_points=MAX_POINTS)
+    ahead = max(v0, 10.0) * (horizon * dt + duration) * 1.5 + 50.0
+    ids, centre = _chain(net, first, position, ahead)
+    line = _window(resample(smooth(centre)), position, ahead)
+    path = frenet.ReferencePath.from_polyline(line, max_points=MAX_POINTS)
     s0, d0 = (float(x) for x in frenet.to_frenet(jnp.asarray(position, jnp.float32), path))
     rel = heading - float(frenet.heading(jnp.float32(s0), path))
     reach = max(v0, 10.0) * horizon * dt
@@ -266,20 +317,20 @@ def read(
         notes.append(f"obstacle {own} is the ego's own recording: removed")
     v_max = _speed_limit(net, ids)
     vd = VehicleDynamics.KS(VEHICLE).parameters
-    # the steering rate over the wheelbase bounds the rate of the path's curvature
-    steer = dict(curvature_rate_max=float(vd.steering.v_max) / float(vd.a + vd.b))
-    limits = stgjax.Limits.create(**steer, **({} if v_max is None else dict(v_max=v_max)))
+    # the steering rate over the wheelbase bounds the rate of the path's
+    # curvature; the drive's power, a_max v_switch, the acceleration at speed
+    vehicle = dict(
+        curvature_rate_max=float(vd.steering.v_max) / float(vd.a + vd.b),
+        accel_power=float(vd.longitudinal.a_max) * float(vd.longitudinal.v_switch),
+    )
+    limits = stgjax.Limits.create(**vehicle, **({} if v_max is None else dict(v_max=v_max)))
     if v0 > float(limits.v_max):
         notes.append(f"the ego starts at {v0:.2f} m/s, above the limit {float(limits.v_max):.2f}")
-    xy, yaw, speed, valid, size = _actors(cr, int(init.time_step), horizon, dt)
-    sd = np.asarray(frenet.to_frenet(jnp.asarray(xy, jnp.float32), path), np.float64)
+    sd, s_speed, valid, size, _ = tracks(cr, path, int(init.time_step), horizon, dt)
     road = (centres.min() - 1.5 * width, centres.max() + 1.5 * width)
     valid &= (sd[..., 1] > road[0]) & (sd[..., 1] < road[1])
-    valid &= (sd[..., 0] > 0.0) & (sd[..., 0] < float(path.length))
     near = np.where(valid, np.abs(sd[..., 0] - s0), np.inf).min(axis=0)
     keep = [j for j in np.argsort(near) if np.isfinite(near[j])][:max_actors]
-    s_heading = np.asarray(frenet.heading(jnp.asarray(sd[..., 0], jnp.float32), path))
-    s_speed = speed * np.cos(yaw - s_heading)
     meta = dict(source="commonroad", benchmark_id=str(cr.scenario_id), file=str(file))
     scenario = stgjax.make_scenario(
         ego=[s0, d0, v0 * np.cos(rel), v0 * np.sin(rel)],

@@ -113,17 +113,42 @@ def _ks_states(
             f"the scenario's time step {problem.scenario.dt} s is not a multiple of the "
             f"planner's {dt} s; plan with PlannerConfig(dt=...) that divides it"
         )
+    at = np.arange(0, len(xy), every)
+    rear = xy[at] - p.b * np.stack([np.cos(yaw[at]), np.sin(yaw[at])], -1)
+    speed = _step_speeds(rear, problem.scenario.dt, speed[at])
     t0 = int(init.time_step)
     return [
         KSState(
             time_step=t0 + i,
             position=xy[k],
             steering_angle=float(steer[k]),
-            velocity=float(speed[k]),
+            velocity=float(speed[i]),
             orientation=float(yaw[k]),
         )  # fmt: skip
-        for i, k in enumerate(range(0, len(xy), every))
+        for i, k in enumerate(at)
     ]
+
+
+def _step_speeds(rear: np.ndarray, dt: float, guess: np.ndarray, weight: float = 1.0) -> np.ndarray:
+    """(K,) speeds at the (K, 2) rear-axle points, ``dt`` apart, that KS's
+    constant acceleration over each step carries from point to point: the
+    least-squares solution of (v_k + v_k+1) dt / 2 = |rear_k+1 - rear_k|, with
+    v_0 = ``guess[0]`` fixed and ``weight`` pulling the others towards
+    ``guess`` (central differences, which miss by a fraction of a step's
+    change of acceleration: centimetres at 25 m/s, against the checker's 2 cm)."""
+    n = len(rear) - 1
+    chord = np.linalg.norm(np.diff(rear, axis=0), axis=1) * 2 / dt  # v_k + v_k+1
+    a = np.zeros((2 * n, n))
+    b = np.zeros(2 * n)
+    for k in range(n):  # unknowns v_1 .. v_n
+        if k > 0:
+            a[k, k - 1] = 1.0
+        a[k, k] = 1.0
+        b[k] = chord[k] - (guess[0] if k == 0 else 0.0)
+    a[n:] = weight * np.eye(n)
+    b[n:] = weight * guess[1:]
+    rest = np.linalg.lstsq(a, b, rcond=None)[0]
+    return np.concatenate([guess[:1], rest])
 
 
 def solution(

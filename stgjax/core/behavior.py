@@ -83,6 +83,14 @@ def lead_and_rear(
     )
 
 
+def power_bound(v_ego: jax.Array | float, limits: Limits) -> jax.Array:
+    """The forward acceleration the vehicle's drive allows at ``v_ego``
+    [m/s^2]: ``limits.accel_power`` / v (v at least 1 m/s); inf without a bound."""
+    bounded = jnp.isfinite(limits.accel_power)
+    power = jnp.where(bounded, limits.accel_power, 0.0)  # no inf * 0 in the gradient
+    return jnp.where(bounded, power / jnp.maximum(v_ego, 1.0), jnp.inf)
+
+
 def routine1(
     s_lead: jax.Array,
     s_rear: jax.Array,
@@ -104,7 +112,8 @@ def routine1(
     Args:
       s_lead, s_rear: gaps to the lead / rear actor [m].
       v_lead, v_rear: their speeds [m/s].
-      limits: a_max_long, a_max_lat, v_max, v_min, v_rec and the safety limits.
+      limits: a_max_long, a_max_lat, v_max, v_min, v_rec, the safety limits
+        and the drive's power (``power_bound``).
       task: ``DTT`` (0) or ``FSPS`` (1).
       v_ego: the ego's speed [m/s] (the ``rss`` rule's follower speed).
       rule: the safe distance, ``safety.RULES``.
@@ -127,6 +136,7 @@ def routine1(
     s_dot_max = jnp.where(lead, v_lead, limits.v_max)  # line 9
     v_rec = jnp.where(lead & fsps, v_lead, limits.v_rec)  # lines 10-11
     acc = jnp.where(rear, 2 * a_long, a_long)  # line 13
+    acc = jnp.minimum(acc, power_bound(v_ego, limits))  # what the vehicle's drive can do
     s_dot_min = jnp.where(rear, v_rear, limits.v_min)  # line 14
     v_rec = jnp.where(rear & fsps & (v_rec < s_dot_min), s_dot_min, v_rec)  # lines 15-16
     both = lead & rear  # line 17

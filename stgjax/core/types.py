@@ -48,7 +48,7 @@ S_LIMIT = 16384.0
 
 
 # Limits that may be inf: no bound
-UNBOUNDED = ("curvature_rate_max",)
+UNBOUNDED = ("curvature_rate_max", "accel_power")
 
 
 @flax.struct.dataclass
@@ -79,6 +79,11 @@ class Limits:
         binds at low speed. inf (the default): no bound, as for SUMO's
         vehicles, which have no steering; a world that knows its vehicle's
         steering sets it (``stgjax.commonroad`` from the vehicle model).
+      accel_power: the vehicle's drive power per mass [m^2/s^3]: at speed v
+        its forward acceleration is at most accel_power / v, also when
+        Routine 1 doubles a_max_long (CommonRoad's vehicle models: a_max
+        v_switch, 84 for the BMW 320i, so 3.4 m/s^2 at 25 m/s). inf (the
+        default): no bound.
     """
 
     v_max: jax.Array
@@ -92,6 +97,7 @@ class Limits:
     a_brake_lead: jax.Array
     s_stop: jax.Array
     curvature_rate_max: jax.Array
+    accel_power: jax.Array
 
     @classmethod
     def create(
@@ -107,6 +113,7 @@ class Limits:
         a_brake_lead: float = 8.0,
         s_stop: float = 3.0,
         curvature_rate_max: float = float("inf"),
+        accel_power: float = float("inf"),
     ) -> Limits:
         """Validated limits; ``v_rec`` defaults to ``v_max``."""
         v_rec = v_max if v_rec is None else v_rec
@@ -122,6 +129,7 @@ class Limits:
             a_brake_lead=a_brake_lead,
             s_stop=s_stop,
             curvature_rate_max=curvature_rate_max,
+            accel_power=accel_power,
         )
         for name, value in values.items():
             if np.isnan(value) or (not np.isfinite(value) and name not in UNBOUNDED):

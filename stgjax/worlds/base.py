@@ -298,7 +298,7 @@ def pack(name: str, dt: float, world: LiveWorld, trace: control.Trace | None) ->
         actors[t, cols] = o.sd
         actor_speed[t, cols] = o.along
         sizes.update(zip(o.ids, map(tuple, o.size), strict=True))
-    if trace is None:
+    if trace is None or not trace.decisions:  # the world drove, or ended before a decision
         decisions = dict(replans=np.zeros(0, int), conflict=np.zeros(0, bool))
         for f in ("cold", "feasible", "failsafe"):
             decisions[f] = np.zeros(0, bool)
