@@ -86,3 +86,19 @@ def test_no_actor_gives_far_gap():
         jnp.tile(jnp.array([4.5, 1.8]), (3, 1)),
     )
     assert float(out[0]) == behavior.NO_ACTOR_GAP and float(out[2]) == behavior.NO_ACTOR_GAP
+
+
+def test_the_drive_caps_the_doubled_acceleration_at_speed():
+    # power 84 m^2/s^3 (the BMW 320i's a_max v_switch): at 25 m/s at most
+    # 84 / 25 = 3.36 m/s^2, so Routine 1's doubled 2 * 3 = 6 (a follower inside
+    # the safety gap, line 13) becomes 3.36 and the comfort 3 stays (by hand)
+    lim = Limits.create(a_max_long=3.0, accel_power=84.0)
+    kw = dict(rule="paper", v_ego=25.0)
+    rear = behavior.routine1(FAR, 5.0, 0.0, 25.0, lim, jnp.int32(DTT), **kw)
+    np.testing.assert_allclose(rear.s_ddot_acc_max, 3.36, rtol=1e-6)
+    free = behavior.routine1(FAR, FAR, 0.0, 0.0, lim, jnp.int32(DTT), **kw)
+    np.testing.assert_allclose(free.s_ddot_acc_max, 3.0, rtol=1e-6)
+    # without a bound (the default) the doubling stands
+    unbounded = Limits.create(a_max_long=3.0)
+    rear = behavior.routine1(FAR, 5.0, 0.0, 25.0, unbounded, jnp.int32(DTT), **kw)
+    np.testing.assert_allclose(rear.s_ddot_acc_max, 6.0, rtol=1e-6)

@@ -187,13 +187,22 @@ def steering_jerk(s_dot: jax.Array, limits: Limits) -> jax.Array:
 
 
 def jerk_limited(
-    lo: jax.Array, hi: jax.Array, v: jax.Array, a: jax.Array, jerk_max: jax.Array, dt: float
+    lo: jax.Array,
+    hi: jax.Array,
+    v: jax.Array,
+    a: jax.Array,
+    jerk_max: jax.Array,
+    dt: float,
+    reach_dt: jax.Array | float | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Narrows a speed window [lo, hi] to the speeds reachable with |jerk| <=
-    ``jerk_max`` from acceleration ``a``: [v + (a - j dt) dt, v + (a + j dt) dt],
-    clipped into [lo, hi] (so when they miss, the nearest end of [lo, hi])."""
-    j_lo = v + (a - jerk_max * dt) * dt
-    j_hi = v + (a + jerk_max * dt) * dt
+    ``jerk_max`` from acceleration ``a``: the acceleration moves by j dt and
+    acts over ``reach_dt`` (default dt; ``types.step_intervals``), so
+    [v + (a - j dt) reach_dt, v + (a + j dt) reach_dt], clipped into [lo, hi]
+    (so when they miss, the nearest end of [lo, hi])."""
+    reach = dt if reach_dt is None else reach_dt
+    j_lo = v + (a - jerk_max * dt) * reach
+    j_hi = v + (a + jerk_max * dt) * reach
     return jnp.clip(j_lo, lo, hi), jnp.clip(j_hi, lo, hi)
 
 
@@ -252,12 +261,12 @@ def virtual_nodes(
             # reaching it at full rate and then easing off at a bounded jerk would
             # overshoot, so FSPS plans have no jerk bound.
             jerk = jnp.where(scenario.task == FSPS, jnp.inf, jerk)
-            v_lo, v_hi = jerk_limited(v_lo, v_hi, s_dot, s_ddot, jerk, dt)
+            v_lo, v_hi = jerk_limited(v_lo, v_hi, s_dot, s_ddot, jerk, dt, reach)
         else:
             jerk = jnp.inf
         # the steering's bound applies in every task
         jerk_d = jnp.minimum(jerk, steering_jerk(s_dot, scenario.limits))
-        vd_lo, vd_hi = jerk_limited(vd_lo, vd_hi, d_dot, d_ddot, jerk_d, dt)
+        vd_lo, vd_hi = jerk_limited(vd_lo, vd_hi, d_dot, d_ddot, jerk_d, dt, reach)
         s_min, s_max = s + v_lo * dt, s + v_hi * dt
         d_min, d_max = d + vd_lo * dt, d + vd_hi * dt
     frac = jnp.linspace(0.0, 1.0, n_v)  # eqs. (7), (9), (10): equal spacing
