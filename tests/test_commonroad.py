@@ -110,6 +110,7 @@ def test_the_command_writes_solutions_and_results(tmp_path):
         assert len(sol.planning_problem_solutions[0].trajectory.state_list) == 26
     table = (tmp_path / "results.md").read_text()
     assert table.count("DEU_A9-3_1_T-1") == 2
+    assert (tmp_path / "DEU_A9-3_1_T-1.png").stat().st_size > 10_000  # the figure
 
 
 def test_the_command_names_bad_input(tmp_path, capsys):

@@ -9,8 +9,10 @@ along the recording (``drive``): its executed trajectory as a solution
 (``<benchmark id>-<planner>-closed.xml``), CommonRoad's verdicts on it and
 its collisions, a recorded follower's from behind apart. Writes
 ``DIR/results.json`` (one record per plan, written as each ends,
-atomically) and ``DIR/results.md``; a file that fails to read or plan is
-reported and the others go on.
+atomically), ``DIR/results.md`` and one figure per scenario
+(``DIR/<benchmark id>.png``: CommonRoad's renderer, the obstacles and every
+trajectory); a file that fails to read or plan is reported and the others
+go on.
 """
 
 from __future__ import annotations
@@ -67,6 +69,27 @@ def one(file: Path, planner: str, out: Path, duration: float | None = None) -> d
         record.update(error=f"{type(err).__name__}: {err}")
     record["wall_s"] = time.perf_counter() - t0
     return record
+
+
+def draw(file: Path, records: list[dict], out: Path) -> None:
+    """``DIR/<benchmark id>.png``: the file's plans and closed loops drawn
+    over the map by CommonRoad's renderer (nothing when none was made)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from commonroad.common.solution import CommonRoadSolutionReader
+
+    from stgjax.commonroad.draw import cartesian, figure
+
+    done = [r for r in records if not r.get("error")]
+    if not done:
+        return
+    paths = {r["planner"]: out / r["solution"] for r in done}
+    paths.update({f"{r['planner']} closed loop": out / r["closed_loop"]["solution"]
+                  for r in done if "closed_loop" in r})  # fmt: skip
+    xy = {name: cartesian(CommonRoadSolutionReader.open(str(p))) for name, p in paths.items()}
+    _, problem = read(file)
+    figure(problem, xy, out / f"{done[0]['scenario']}.png")
 
 
 def agree(r: dict) -> bool | None:
@@ -130,6 +153,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("files", nargs="+", help="CommonRoad scenario files (.xml)")
     ap.add_argument("--planners", default="STG,MFP", help="comma list of STG, MFP")
     ap.add_argument("--out", default="results/commonroad", help="solutions and results folder")
+    ap.add_argument("--no-figures", action="store_true", help="skip the figures")
     ap.add_argument(
         "--closed-loop", type=float, default=None, metavar="SECONDS",
         help="also drive each recording in closed loop for up to SECONDS (replanning every 0.5 s)",
@@ -156,6 +180,8 @@ def main(argv: list[str] | None = None) -> int:
             status = r["error"] or f"stgjax {r['feasible']}, CommonRoad {r['commonroad']}"
             print(f"{Path(f).name} {p}: {status}", flush=True)
             atomic.write_text(out / "results.json", json.dumps(records, indent=1))
+        if not args.no_figures:
+            draw(Path(f), [r for r in records if r["file"] == str(f)], out)
     text = markdown(records)
     atomic.write_text(out / "results.md", text)
     print(text)
