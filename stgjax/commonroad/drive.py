@@ -5,7 +5,7 @@ drives the ego while the recorded traffic replays around it: every step the
 world observes the obstacles where the recording has them (``read.tracks``),
 the scene predicts them as a live world's does (``base.LiveWorld.scene``: the
 measured acceleration and lateral speed held), and the ego moves to the
-commanded position; it replans every ``execute`` steps (0.5 s by default).
+commanded position; it replans on the file's steps nearest 0.5 s.
 The recorded traffic does not react to the ego, so a follower that drives
 into it from behind is told apart from a collision the ego causes
 (``collisions``). The executed trajectory is written as a CommonRoad
