@@ -137,7 +137,7 @@ def test_the_rear_axle_on_a_circle():
     phase = w * t  # the centre's angle on its circle
     xy = big * np.stack([np.cos(phase), np.sin(phase)], -1)
     yaw0 = np.pi / 2 - np.arcsin(b / big)  # the centre's tangent, turned inward
-    yaw, speed = solve._rear_axle(xy, 0.1, yaw0, b)
+    yaw, speed = solve.rear_axle(xy, 0.1, yaw0, b)
     np.testing.assert_allclose(yaw - phase, yaw0, atol=2e-3)
     chord = 2 * big * np.sin(w * 0.1 / 2) / 0.1  # the centre's step-mean speed
     np.testing.assert_allclose(speed[1:-1], chord * r / big, rtol=1e-3)

@@ -82,3 +82,25 @@ def test_vmaps_over_paths():
 def test_bad_polylines(bad, match):
     with pytest.raises(ValueError, match=match):
         frenet.ReferencePath.from_polyline(bad)
+
+
+def test_resample_spaces_vertices_evenly_along_the_line():
+    # an L of 3 m then 4 m: 7 m of line, vertices every 2 m along it (by hand:
+    # 0, 2 on the first leg, 4 and 6 on the second, and the end at 7)
+    xy = np.array([[0.0, 0.0], [3.0, 0.0], [3.0, 4.0]])
+    out = frenet.resample(xy, 2.0)
+    np.testing.assert_allclose(out, [[0, 0], [2, 0], [3, 1], [3, 3], [3, 4]], atol=1e-12)
+    dense = np.stack([np.linspace(0, 100, 1001), np.zeros(1001)], -1)  # drawn every 0.1 m
+    assert len(frenet.resample(dense, 2.0)) == 51  # 100 / 2 + 1, however densely drawn
+
+
+def test_track_turns_gaps_and_the_ends_into_invalid_steps():
+    path = frenet.ReferencePath.from_polyline(np.array([[0.0, 0.0], [100.0, 0.0]]))
+    xy = np.array(
+        [[[10.0, 1.0], [-5.0, 0.0]], [[np.nan, np.nan], [50.0, -2.0]], [[30.0, 1.0], [120.0, 0.0]]]
+    )
+    sd, valid = frenet.track(xy, path)
+    # a gap (NaN), and points before the path's start or past its end, are invalid
+    assert valid.tolist() == [[True, False], [False, True], [True, False]]
+    np.testing.assert_allclose(sd[valid], [[10.0, 1.0], [50.0, -2.0], [30.0, 1.0]], atol=1e-4)
+    assert np.all(sd[~valid] == 0.0)

@@ -14,6 +14,7 @@ from commonroad_dc.feasibility.vehicle_dynamics import VehicleDynamics
 
 import stgjax
 from stgjax.core import frenet
+from stgjax.core.frenet import resample
 from stgjax.core.types import Scenario
 
 VEHICLE = VehicleType.BMW_320i  # CommonRoad's vehicle type 2
@@ -54,17 +55,6 @@ def _value(x: Any) -> Any:
     if hasattr(x, "start") and hasattr(x, "end"):
         return 0.5 * (float(x.start) + float(x.end))
     return x
-
-
-def resample(xy: np.ndarray, spacing: float = SPACING) -> np.ndarray:
-    """(P, 2) polyline -> vertices every ``spacing`` metres along it [m]
-    (the last vertex kept), so a path's padding does not depend on how
-    densely its map was drawn."""
-    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    keep = np.concatenate([[True], seg > 1e-6])
-    xy, s = xy[keep], np.concatenate([[0.0], np.cumsum(seg[seg > 1e-6])])
-    at = np.append(np.arange(0.0, s[-1], spacing), s[-1])
-    return np.stack([np.interp(at, s, xy[:, 0]), np.interp(at, s, xy[:, 1])], -1)
 
 
 def smooth(xy: np.ndarray, sigma: float = SMOOTHING) -> np.ndarray:
@@ -252,14 +242,13 @@ def tracks(
     then, and within the path's length: gaps and the ends are invalid), (M, 2)
     size [m] and (M,) obstacle ids."""
     xy, yaw, speed, valid, size = _actors(scenario, t0, steps, dt)
-    sd = np.asarray(frenet.to_frenet(jnp.asarray(xy, jnp.float32), path), np.float64)
-    valid &= (sd[..., 0] > 0.0) & (sd[..., 0] < float(path.length))
+    sd, valid = frenet.track(np.where(valid[..., None], xy, np.nan), path)
     s_heading = np.asarray(frenet.heading(jnp.asarray(sd[..., 0], jnp.float32), path))
     along = np.where(valid, speed * np.cos(yaw - s_heading), 0.0)
     ids = np.asarray(
         [ob.obstacle_id for ob in [*scenario.dynamic_obstacles, *scenario.static_obstacles]], int
     )
-    return np.where(valid[..., None], sd, 0.0), along, valid, size, ids
+    return sd, along, valid, size, ids
 
 
 def recording_steps(scenario: Any, t0: int, dt: float) -> int:

@@ -63,7 +63,7 @@ def verdict(positions: np.ndarray, scenario: Scenario, cfg: PlannerConfig | None
     return dict(feasible=why is None, why=why, step=step)
 
 
-def _rear_axle(
+def rear_axle(
     xy: np.ndarray, dt: float, yaw0: float, b: float, substeps: int = 20
 ) -> tuple[np.ndarray, np.ndarray]:
     """The heading [rad] and rear-axle speed [m/s] at each of the (P, 2)
@@ -102,7 +102,7 @@ def _ks_states(
     ].initial_state
     xy[0] = np.asarray(init.position, np.float64)  # the solution starts where the problem does
     p = VehicleDynamics.KS(VEHICLE).parameters
-    yaw, speed = _rear_axle(xy, dt, float(init.orientation), float(p.b))
+    yaw, speed = rear_axle(xy, dt, float(init.orientation), float(p.b))
     speed[0] = float(init.velocity)
     steer = np.arctan((p.a + p.b) * np.gradient(yaw, dt) / np.maximum(speed, 0.5))
     steer = np.clip(steer, p.steering.min, p.steering.max)

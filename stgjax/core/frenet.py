@@ -70,7 +70,7 @@ class ReferencePath:
         if p > max_points:
             raise ValueError(
                 f"reference_path has {p} vertices, more than max_points={max_points}: "
-                "resample it or raise max_points"
+                "resample it (frenet.resample) or raise max_points"
             )
         seg = np.diff(xy, axis=0)
         length = np.linalg.norm(seg, axis=1)
@@ -170,3 +170,42 @@ def heading(s: jax.Array, path: ReferencePath) -> jax.Array:
     j = jnp.clip(count - 1, 0, n_valid - 2)
     e = path.xy[j + 1] - path.xy[j]
     return jnp.arctan2(e[..., 1], e[..., 0])
+
+
+def resample(xy: np.ndarray, spacing: float = 2.0) -> np.ndarray:
+    """(P, 2) polyline -> vertices every ``spacing`` metres along it [m], the
+    last vertex kept (host numpy).
+
+    A map draws its lines as densely as it likes; resampled, a path of length
+    L has ceil(L / spacing) + 1 vertices, so ``ReferencePath.from_polyline``'s
+    ``max_points`` = L_max / spacing + 1 fits every path up to L_max and all
+    of them share one compiled program (2 m: 512 points for about 1 km)."""
+    xy = np.asarray(xy, np.float64)
+    if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < 2:
+        raise ValueError(f"resample needs a (P >= 2, 2) polyline, got shape {xy.shape}")
+    if not spacing > 0:
+        raise ValueError(f"spacing={spacing} must be > 0 m")
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-6])
+    xy, s = xy[keep], np.concatenate([[0.0], np.cumsum(seg[seg > 1e-6])])
+    at = np.append(np.arange(0.0, s[-1], spacing), s[-1])
+    return np.stack([np.interp(at, s, xy[:, 0]), np.interp(at, s, xy[:, 1])], -1)
+
+
+def track(xy: np.ndarray, path: ReferencePath) -> tuple[np.ndarray, np.ndarray]:
+    """Cartesian tracks -> Frenet tracks with their gaps as invalid steps.
+
+    Args:
+      xy: (..., 2) recorded centres [m], NaN where a track has no sample
+        (before it starts, after it ends, a gap).
+      path: the Frenet frame.
+
+    Returns:
+      (sd (..., 2) [m], 0 where invalid; valid (...) bool: recorded, and
+      within the path's length, 0 < s < length).
+    """
+    xy = np.asarray(xy, np.float64)
+    seen = np.all(np.isfinite(xy), axis=-1)
+    sd = np.asarray(to_frenet(jnp.asarray(np.where(seen[..., None], xy, 0.0), jnp.float32), path))
+    valid = seen & (sd[..., 0] > 0.0) & (sd[..., 0] < float(path.length))
+    return np.where(valid[..., None], sd, 0.0).astype(np.float64), valid
