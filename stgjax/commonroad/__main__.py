@@ -27,31 +27,37 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from stgjax.bench import cli
-from stgjax.commonroad import check, drive, plan, read, solution, verdict, write
-from stgjax.commonroad.solve import PLANNERS
+from stgjax.commonroad import Problem, check, drive, plan, read, solution, verdict, write
+from stgjax.commonroad.solve import PLANNERS, cartesian
 from stgjax.core import atomic
 
 
-def closed(file: Path, planner: str, out: Path, duration: float) -> dict:
-    """The ``closed_loop`` part of a record: the drive along the recording."""
+def closed(file: Path, planner: str, out: Path, duration: float) -> tuple[dict, np.ndarray]:
+    """The ``closed_loop`` part of a record, the drive along the recording,
+    and the executed trajectory's (K, 2) Cartesian points."""
     scenario, problem = read(file, duration=duration)
     d = drive(scenario, problem, planner, duration=duration)
     name = f"{problem.benchmark_id}-{planner}-closed.xml"
     write(d.solution, out, name)
     run = d.run
-    return dict(
+    part = dict(
         steps=len(run.positions) - 1, ended=run.ended, solution=name, commonroad=d.commonroad,
         collisions=d.collisions, ego_caused=d.ego_caused, decisions=len(run.replans),
         failsafe=int(run.failsafe.sum()),
     )  # fmt: skip
+    return part, cartesian(d.solution)
 
 
-def one(file: Path, planner: str, out: Path, duration: float | None = None) -> dict:
-    """One (file, planner) record of ``results.json``; with ``duration`` [s]
-    also its closed loop."""
+def one(file: Path, planner: str, out: Path, duration: float | None = None) -> tuple:
+    """One (file, planner) record of ``results.json``, with ``duration`` [s]
+    also its closed loop; and what the figure draws: the ``Problem`` and the
+    trajectories' Cartesian points by name (None and {} after an error)."""
     t0 = time.perf_counter()
     record: dict = dict(file=str(file), planner=planner)
+    problem, xy = None, {}
     try:
         scenario, problem = read(file)
         positions = plan(scenario, planner)
@@ -63,33 +69,26 @@ def one(file: Path, planner: str, out: Path, duration: float | None = None) -> d
             scenario=problem.benchmark_id, **mine, solution=name,
             commonroad=check(sol, problem), notes=list(problem.notes), error=None,
         )  # fmt: skip
+        xy[planner] = cartesian(sol)
         if duration is not None:
-            record["closed_loop"] = closed(file, planner, out, duration)
+            record["closed_loop"], xy[f"{planner} closed loop"] = closed(
+                file, planner, out, duration
+            )
     except Exception as err:  # one file's failure is reported, the others go on
         record.update(error=f"{type(err).__name__}: {err}")
     record["wall_s"] = time.perf_counter() - t0
-    return record
+    return record, problem, xy
 
 
-def draw(file: Path, records: list[dict], out: Path) -> None:
-    """``DIR/<benchmark id>.png``: the file's plans and closed loops drawn
-    over the map by CommonRoad's renderer (nothing when none was made)."""
+def draw(problem: Problem, xy: dict[str, np.ndarray], out: Path) -> None:
+    """``DIR/<benchmark id>.png``: a file's plans and closed loops drawn over
+    the map by CommonRoad's renderer."""
     import matplotlib
 
     matplotlib.use("Agg")
-    from commonroad.common.solution import CommonRoadSolutionReader
+    from stgjax.commonroad.draw import figure
 
-    from stgjax.commonroad.draw import cartesian, figure
-
-    done = [r for r in records if not r.get("error")]
-    if not done:
-        return
-    paths = {r["planner"]: out / r["solution"] for r in done}
-    paths.update({f"{r['planner']} closed loop": out / r["closed_loop"]["solution"]
-                  for r in done if "closed_loop" in r})  # fmt: skip
-    xy = {name: cartesian(CommonRoadSolutionReader.open(str(p))) for name, p in paths.items()}
-    _, problem = read(file)
-    figure(problem, xy, out / f"{done[0]['scenario']}.png")
+    figure(problem, xy, out / f"{problem.benchmark_id}.png")
 
 
 def agree(r: dict) -> bool | None:
@@ -174,14 +173,16 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     records = []
     for f in args.files:
+        problem, drawn = None, {}
         for p in args.planners:
-            records.append(one(Path(f), p, out, args.closed_loop))
-            r = records[-1]
+            r, problem_p, xy = one(Path(f), p, out, args.closed_loop)
+            records.append(r)
+            problem, drawn = problem or problem_p, {**drawn, **xy}
             status = r["error"] or f"stgjax {r['feasible']}, CommonRoad {r['commonroad']}"
             print(f"{Path(f).name} {p}: {status}", flush=True)
             atomic.write_text(out / "results.json", json.dumps(records, indent=1))
-        if not args.no_figures:
-            draw(Path(f), [r for r in records if r["file"] == str(f)], out)
+        if drawn and not args.no_figures:
+            draw(problem, drawn, out)
     text = markdown(records)
     atomic.write_text(out / "results.md", text)
     print(text)

@@ -12,19 +12,12 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
-from commonroad.common.solution import Solution
 from commonroad.visualization.mp_renderer import MPRenderer
 
 from stgjax import viz
 from stgjax.commonroad.read import Problem
 
 MARGIN = 15.0  # m of map around the trajectories
-
-
-def cartesian(sol: Solution) -> np.ndarray:
-    """(K, 2) the centre positions of a solution's states [m]."""
-    states = sol.planning_problem_solutions[0].trajectory.state_list
-    return np.asarray([s.position for s in states], np.float64)
 
 
 def figure(problem: Problem, trajectories: Mapping[str, np.ndarray], path: str | Path) -> Path:
@@ -52,4 +45,4 @@ def figure(problem: Problem, trajectories: Mapping[str, np.ndarray], path: str |
     return viz.save(fig, path)
 
 
-__all__ = ["cartesian", "figure"]
+__all__ = ["figure"]

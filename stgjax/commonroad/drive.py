@@ -95,11 +95,8 @@ class RecordingWorld(base.LiveWorld):
         self.ego_speed = float(command.velocity[0])
         self.k += 1
         obs = self.observe()
-        reach = (self.ego_size + obs.size) / 2
-        delta = np.abs(obs.sd - obs.ego_sd)
-        overlap = bool(np.any((delta[:, 0] < reach[:, 0]) & (delta[:, 1] < reach[:, 1])))
         met = base.conflict(obs, self.ego_size, self.template, self.cfg)
-        self.record(obs, command.target, overlap, met)
+        self.record(obs, command.target, base.overlaps(obs, self.ego_size), met)
         return True
 
 

@@ -197,6 +197,12 @@ def check(sol: Solution, problem: Problem) -> dict[str, bool]:
     return out
 
 
+def cartesian(sol: Solution) -> np.ndarray:
+    """(K, 2) the centre positions of a solution's states [m]."""
+    states = sol.planning_problem_solutions[0].trajectory.state_list
+    return np.asarray([s.position for s in states], np.float64)
+
+
 def write(sol: Solution, folder: str | Path, name: str) -> Path:
     """Writes ``sol`` as ``folder/name`` (CommonRoad's XML); returns the path."""
     folder = Path(folder)

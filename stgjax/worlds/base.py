@@ -118,13 +118,18 @@ def lead_gaps(ego_sd, ego_size, sd, size) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(lead) & valid, np.asarray(gap, np.float64)
 
 
+def overlaps(obs: Observation, ego_size) -> bool:
+    """The ego's rectangle overlaps an actor's in the Frenet frame."""
+    reach = (np.asarray(ego_size) + obs.size) / 2
+    delta = np.abs(obs.sd - obs.ego_sd)
+    return bool(np.any((delta[:, 0] < reach[:, 0]) & (delta[:, 1] < reach[:, 1])))
+
+
 def conflict(obs: Observation, ego_size, scenario: Scenario, cfg: PlannerConfig) -> bool:
     """The ego overlaps an actor, or is inside a lead's safe distance (``safety``)."""
     if not len(obs.sd):
         return False
-    reach = (ego_size + obs.size) / 2
-    delta = obs.sd - obs.ego_sd
-    overlap = np.any((np.abs(delta[:, 0]) < reach[:, 0]) & (np.abs(delta[:, 1]) < reach[:, 1]))
+    overlap = overlaps(obs, ego_size)
     lead, gap = lead_gaps(obs.ego_sd, ego_size, obs.sd, obs.size)
     inside = np.asarray(
         safety.inside(
