@@ -159,3 +159,39 @@ def test_explain_names_the_first_rule_that_fails_and_its_step():
     actors[5:, 0, 1] = 0.0
     blocked = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], actors, speed)
     assert metrics.explain(cruise, blocked, SMALL) == ("collision", 4)
+
+
+def test_a_start_over_the_edge_may_keep_its_depth_but_not_go_deeper():
+    # the body 0.1 m over the upper edge at k = 0, parallel to the road (by hand:
+    # d_upper bounds the centre of an unturned body, so d_upper + 0.1 reaches 0.1 m over)
+    sc = stgjax.make_scenario([0.0, 4.8 - 0.9 + 0.1, 20.0, 0.0], lane_width=3.2)
+    assert float(sc.d_upper) == pytest.approx(4.8 - 0.9)
+    np.testing.assert_allclose(graph.start_beyond_road(sc), [0.0, 0.1], atol=1e-5)
+    parallel = jnp.asarray([20.0, 0.0])
+    at = lambda dd: jnp.asarray([10.0, float(sc.d_upper) + dd])  # noqa: E731
+    np.testing.assert_allclose(graph.beyond_road(at(0.05), parallel, sc), [0.0, 0.05], atol=1e-5)
+    assert not bool(metrics.off_road(at(0.05), parallel, sc))  # back toward the road
+    assert not bool(metrics.off_road(at(0.1), parallel, sc))  # as deep as the start
+    assert bool(metrics.off_road(at(0.15), parallel, sc))  # deeper
+    # the allowance is the upper edge's alone: 1 cm over the lower edge is off the road
+    assert bool(metrics.off_road(jnp.asarray([10.0, float(sc.d_lower) - 0.01]), parallel, sc))
+    # a start on the road keeps the plain rule: 1 cm over is off the road
+    on = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0], lane_width=3.2)
+    assert bool(metrics.off_road(at(0.01), parallel, on))
+    # steering back toward the road, the turned body's swing is allowed while
+    # the unturned body keeps within the start's depth
+    back = jnp.asarray([8.0, -1.0])  # 0.124 rad toward the road at 8 m/s
+    assert float(graph.beyond_road(at(0.1), back, sc)[1]) > 0.1 + 0.1  # swings out
+    assert not bool(metrics.off_road(at(0.1), back, sc))
+    assert bool(metrics.off_road(at(0.1), back * jnp.asarray([1.0, -1.0]), sc))  # outward
+
+
+def test_a_plan_from_a_start_over_the_edge_is_feasible_and_returns_to_the_road():
+    # before the rule allowed the start's depth, every plan from here broke the road
+    # rule at its first step and the closed loop's fail-safe braked to a stop
+    sc = stgjax.make_scenario([0.0, 4.8 - 0.9 + 0.1, 20.0, 0.0], lane_width=3.2)
+    p = stgjax.plan(sc, SMALL)
+    assert metrics.explain(p.positions, sc, SMALL) == (None, None)
+    assert bool(p.feasible)
+    vel, _, _ = metrics.kinematics(p.positions, sc, DT)
+    np.testing.assert_allclose(graph.beyond_road(p.positions[-1], vel[-1], sc), 0.0)

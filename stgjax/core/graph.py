@@ -112,6 +112,32 @@ def body_extent(velocity: jax.Array, size: jax.Array) -> jax.Array:
     return jnp.maximum(extent, 0.0)
 
 
+def beyond_road(position: jax.Array, velocity: jax.Array | None, scenario: Scenario) -> jax.Array:
+    """(..., 2) how far [m] the ego's body, turned to the heading of
+    ``velocity`` (None: unturned), reaches beyond the lower and the upper road
+    edge (0 on the road).
+
+    The edges are d_lower - W/2 and d_upper + W/2 (``Scenario.d_lower`` and
+    ``d_upper`` bound the centre of an unturned body); the turned body reaches
+    ``body_extent`` farther.
+
+    Args:
+      position: (..., 2) (s, d) [m]; velocity: (..., 2) (s_dot, d_dot), the
+        step's mean [m/s].
+    """
+    extent = 0.0 if velocity is None else body_extent(velocity, scenario.ego_size)
+    d = position[..., 1]
+    over = jnp.stack([scenario.d_lower - (d - extent), (d + extent) - scenario.d_upper], -1)
+    return jnp.maximum(over, 0.0)
+
+
+def start_beyond_road(scenario: Scenario) -> jax.Array:
+    """(2,) how far [m] the ego's body at k = 0, turned to its velocity,
+    reaches beyond the lower and the upper road edge (``beyond_road``; 0 on
+    the road): a plan may keep that depth, not go deeper (``metrics.off_road``)."""
+    return beyond_road(scenario.ego[:2], scenario.ego[2:4], scenario)
+
+
 def lateral_window(
     d: jax.Array,
     d_dot: jax.Array,
@@ -153,20 +179,22 @@ def lateral_window(
     a_lat = scenario.limits.a_max_lat
     r_lo = d_dot - c.d_ddot_max * reach_dt
     r_hi = d_dot + c.d_ddot_max * reach_dt
-    gap_up = scenario.d_upper - margin - d
-    gap_down = d - scenario.d_lower - margin
+    # a start with its body over an edge may keep its depth (metrics.off_road)
+    over_down, over_up = start_beyond_road(scenario)
+    gap_up = scenario.d_upper + over_up - margin - d
+    gap_down = d - scenario.d_lower + over_down - margin
     swing = 0.0
     if forward is not None:
         swing = 0.5 * scenario.ego_size[0] / jnp.maximum(forward, SWING_FLOOR)
     v_up = _stopping_speed(gap_up, a_lat, dt + swing)
     v_down = -_stopping_speed(gap_down, a_lat, dt + swing)
     if forward is not None:
-        # moving away from an edge swings the rear corners towards it
+        # moving away from an edge swings the rear corners towards it (allowed
+        # from a start over an edge, which could not turn back otherwise)
         away = jnp.maximum(swing - dt, 1e-6)
-        v_down = jnp.where(
-            swing > dt, jnp.maximum(v_down, -jnp.maximum(gap_up, 0.0) / away), v_down
-        )
-        v_up = jnp.where(swing > dt, jnp.minimum(v_up, jnp.maximum(gap_down, 0.0) / away), v_up)
+        from_up, from_down = (swing > dt) & (over_up <= 0.0), (swing > dt) & (over_down <= 0.0)
+        v_down = jnp.where(from_up, jnp.maximum(v_down, -jnp.maximum(gap_up, 0.0) / away), v_down)
+        v_up = jnp.where(from_down, jnp.minimum(v_up, jnp.maximum(gap_down, 0.0) / away), v_up)
     if cap is not None:
         v_up, v_down = jnp.minimum(v_up, cap), jnp.maximum(v_down, -cap)
     lo, hi = jnp.maximum(r_lo, v_down), jnp.minimum(r_hi, v_up)

@@ -12,7 +12,8 @@ of ``graph.longitudinal_window`` (Routine 1's window with the safety-gap speed
 ``v_gap``, intersected with its acceleration limits; a ride at the full allowed
 rate towards a window it cannot yet reach counts as allowed), |lateral
 acceleration| <= Routine 1's d_ddot_max, the heading bound, and the body,
-turned to the step's heading, on the road (``off_road``), with
+turned to the step's heading, on the road, or no farther off it than at
+the start (``off_road``), with
 ``PlannerConfig.tolerance``. The first step's acceleration is the physical
 one for the scene's kind of initial speed (``types.step_intervals``).
 """
@@ -143,19 +144,32 @@ def off_road(
     position: jax.Array, velocity: jax.Array, scenario: Scenario, tol: jax.Array | float = 0.0
 ) -> jax.Array:
     """(...) bool: the ego's body, turned to the heading of ``velocity``,
-    crosses a road edge by more than ``tol`` [m].
+    reaches beyond a road edge by more than ``tol`` [m] and farther than it
+    does beyond that edge at k = 0 (``graph.beyond_road``,
+    ``graph.start_beyond_road``).
 
-    The edges are d_lower - W/2 and d_upper + W/2 (``Scenario.d_lower`` and
-    ``d_upper`` bound the centre of an unturned body); the turned body reaches
-    ``graph.body_extent`` farther.
+    A start with its body over an edge (a recording's car a few centimetres
+    over a lanelet's bound) may move back onto the road or keep its depth,
+    not go deeper; moving back, the rear corners swing out as the body turns
+    (``graph.body_extent``), so while the step moves toward the road only
+    its unturned body's depth counts (the planner's ``graph.lateral_window``
+    keeps the same rule). Without this every plan from such a
+    start breaks the rule at its first step, and the closed loop's fail-safe
+    brakes to a stop for it (the ``distance`` rule treats a start inside a
+    lead's safe distance alike). A start on the road keeps the plain rule.
 
     Args:
       position: (..., 2) (s, d) [m]; velocity: (..., 2) (s_dot, d_dot), the
         step's mean [m/s].
     """
-    extent = graph.body_extent(velocity, scenario.ego_size)
-    d = position[..., 1]
-    return (d - extent < scenario.d_lower - tol) | (d + extent > scenario.d_upper + tol)
+    start = graph.start_beyond_road(scenario)  # (2,): the lower edge, the upper
+    allowed = start + tol
+    # away from each edge: the lower one's is +d, the upper one's -d
+    toward_road = jnp.stack([velocity[..., 1] > 0.0, velocity[..., 1] < 0.0], -1)
+    unturned = graph.beyond_road(position, None, scenario)
+    swinging_back = (start > 0.0) & toward_road & (unturned <= allowed)
+    over = (graph.beyond_road(position, velocity, scenario) > allowed) & ~swinging_back
+    return jnp.any(over, axis=-1)
 
 
 def distance_violations(positions: jax.Array, scenario: Scenario, cfg: PlannerConfig) -> jax.Array:
