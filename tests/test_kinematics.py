@@ -13,7 +13,7 @@ import pytest
 from conftest import DT, SMALL, T, constant_speed_actors, traffic_scenario
 
 import stgjax
-from stgjax.core import control, failsafe, graph, metrics, types
+from stgjax.core import control, failsafe, metrics, road, types
 
 
 def test_step_intervals_by_hand():
@@ -109,9 +109,9 @@ def test_body_extent_by_hand():
     # L = 4.5, W = 1.8 at a heading of 0.1 rad: 2.25 sin 0.1 + 0.9 (cos 0.1 - 1)
     want = 2.25 * np.sin(0.1) + 0.9 * (np.cos(0.1) - 1.0)
     v = jnp.asarray([np.cos(0.1), np.sin(0.1)]) * 20.0
-    assert float(graph.body_extent(v, jnp.asarray([4.5, 1.8]))) == pytest.approx(want, rel=1e-5)
-    assert float(graph.body_extent(jnp.asarray([20.0, 0.0]), jnp.asarray([4.5, 1.8]))) == 0.0
-    assert float(graph.body_extent(jnp.zeros(2), jnp.asarray([4.5, 1.8]))) == 0.0
+    assert float(road.body_extent(v, jnp.asarray([4.5, 1.8]))) == pytest.approx(want, rel=1e-5)
+    assert float(road.body_extent(jnp.asarray([20.0, 0.0]), jnp.asarray([4.5, 1.8]))) == 0.0
+    assert float(road.body_extent(jnp.zeros(2), jnp.asarray([4.5, 1.8]))) == 0.0
 
 
 def test_the_road_test_turns_the_body():
@@ -166,10 +166,10 @@ def test_a_start_over_the_edge_may_keep_its_depth_but_not_go_deeper():
     # d_upper bounds the centre of an unturned body, so d_upper + 0.1 reaches 0.1 m over)
     sc = stgjax.make_scenario([0.0, 4.8 - 0.9 + 0.1, 20.0, 0.0], lane_width=3.2)
     assert float(sc.d_upper) == pytest.approx(4.8 - 0.9)
-    np.testing.assert_allclose(graph.start_beyond_road(sc), [0.0, 0.1], atol=1e-5)
+    np.testing.assert_allclose(road.start_beyond_road(sc), [0.0, 0.1], atol=1e-5)
     parallel = jnp.asarray([20.0, 0.0])
     at = lambda dd: jnp.asarray([10.0, float(sc.d_upper) + dd])  # noqa: E731
-    np.testing.assert_allclose(graph.beyond_road(at(0.05), parallel, sc), [0.0, 0.05], atol=1e-5)
+    np.testing.assert_allclose(road.beyond_road(at(0.05), parallel, sc), [0.0, 0.05], atol=1e-5)
     assert not bool(metrics.off_road(at(0.05), parallel, sc))  # back toward the road
     assert not bool(metrics.off_road(at(0.1), parallel, sc))  # as deep as the start
     assert bool(metrics.off_road(at(0.15), parallel, sc))  # deeper
@@ -181,7 +181,7 @@ def test_a_start_over_the_edge_may_keep_its_depth_but_not_go_deeper():
     # steering back toward the road, the turned body's swing is allowed while
     # the unturned body keeps within the start's depth
     back = jnp.asarray([8.0, -1.0])  # 0.124 rad toward the road at 8 m/s
-    assert float(graph.beyond_road(at(0.1), back, sc)[1]) > 0.1 + 0.1  # swings out
+    assert float(road.beyond_road(at(0.1), back, sc)[1]) > 0.1 + 0.1  # swings out
     assert not bool(metrics.off_road(at(0.1), back, sc))
     assert bool(metrics.off_road(at(0.1), back * jnp.asarray([1.0, -1.0]), sc))  # outward
 
@@ -194,4 +194,4 @@ def test_a_plan_from_a_start_over_the_edge_is_feasible_and_returns_to_the_road()
     assert metrics.explain(p.positions, sc, SMALL) == (None, None)
     assert bool(p.feasible)
     vel, _, _ = metrics.kinematics(p.positions, sc, DT)
-    np.testing.assert_allclose(graph.beyond_road(p.positions[-1], vel[-1], sc), 0.0)
+    np.testing.assert_allclose(road.beyond_road(p.positions[-1], vel[-1], sc), 0.0)

@@ -23,6 +23,7 @@ import numpy as np
 
 from stgjax.core.behavior import Constraints, speed_window
 from stgjax.core.config import PlannerConfig
+from stgjax.core.road import start_beyond_road
 from stgjax.core.types import FSPS, Limits, Scenario
 
 REL_ACTOR_EGO, REL_EGO_ACTOR, REL_EGO_VS, REL_EGO_VD, REL_VS_VS, REL_VD_VD = range(6)
@@ -91,53 +92,6 @@ def heading_bound(s_dot: jax.Array, heading_max: float) -> jax.Array:
 SWING_FLOOR = 0.5
 
 
-def body_extent(velocity: jax.Array, size: jax.Array) -> jax.Array:
-    """(...) how much farther a body heading along ``velocity`` reaches
-    sideways than one parallel to the path [m].
-
-    A (length L, width W) rectangle centred on its position and turned by the
-    heading theta = atan2(d_dot, s_dot) reaches (L/2)|sin theta| + (W/2)
-    cos theta either side of its centre, against W/2 unturned (the road's
-    tangent for the Frenet frame's edges; the path's curvature is neglected).
-
-    Args:
-      velocity: (..., 2) (s_dot, d_dot) [m/s]; size: (2,) (L, W) [m].
-    """
-    speed = jnp.linalg.norm(velocity, axis=-1)
-    moving = speed > 1e-6
-    safe = jnp.where(moving, speed, 1.0)
-    sin = jnp.where(moving, jnp.abs(velocity[..., 1]) / safe, 0.0)
-    cos = jnp.where(moving, velocity[..., 0] / safe, 1.0)
-    extent = 0.5 * size[0] * sin + 0.5 * size[1] * (jnp.abs(cos) - 1.0)
-    return jnp.maximum(extent, 0.0)
-
-
-def beyond_road(position: jax.Array, velocity: jax.Array | None, scenario: Scenario) -> jax.Array:
-    """(..., 2) how far [m] the ego's body, turned to the heading of
-    ``velocity`` (None: unturned), reaches beyond the lower and the upper road
-    edge (0 on the road).
-
-    The edges are d_lower - W/2 and d_upper + W/2 (``Scenario.d_lower`` and
-    ``d_upper`` bound the centre of an unturned body); the turned body reaches
-    ``body_extent`` farther.
-
-    Args:
-      position: (..., 2) (s, d) [m]; velocity: (..., 2) (s_dot, d_dot), the
-        step's mean [m/s].
-    """
-    extent = 0.0 if velocity is None else body_extent(velocity, scenario.ego_size)
-    d = position[..., 1]
-    over = jnp.stack([scenario.d_lower - (d - extent), (d + extent) - scenario.d_upper], -1)
-    return jnp.maximum(over, 0.0)
-
-
-def start_beyond_road(scenario: Scenario) -> jax.Array:
-    """(2,) how far [m] the ego's body at k = 0, turned to its velocity,
-    reaches beyond the lower and the upper road edge (``beyond_road``; 0 on
-    the road): a plan may keep that depth, not go deeper (``metrics.off_road``)."""
-    return beyond_road(scenario.ego[:2], scenario.ego[2:4], scenario)
-
-
 def lateral_window(
     d: jax.Array,
     d_dot: jax.Array,
@@ -161,7 +115,7 @@ def lateral_window(
     rate).
 
     With ``forward`` (the slowest forward speed of the next step [m/s]) the
-    bounds hold for the turned body (``body_extent``): at lateral speed v its
+    bounds hold for the turned body (``road.body_extent``): at lateral speed v its
     corners reach at most c |v| farther, c = (L/2) / forward (|sin| <= |tan|),
     so moving towards an edge needs dt v + c v + v^2 / (2 a) <= gap, and
     moving away from it (the rear corner swings towards it) |v| (c - dt) <=

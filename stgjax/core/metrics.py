@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stgjax.core import behavior, graph, potentials, safety
+from stgjax.core import behavior, graph, potentials, road, safety
 from stgjax.core.config import PlannerConfig
 from stgjax.core.types import Metrics, Scenario, step_intervals
 
@@ -145,13 +145,13 @@ def off_road(
 ) -> jax.Array:
     """(...) bool: the ego's body, turned to the heading of ``velocity``,
     reaches beyond a road edge by more than ``tol`` [m] and farther than it
-    does beyond that edge at k = 0 (``graph.beyond_road``,
-    ``graph.start_beyond_road``).
+    does beyond that edge at k = 0 (``road.beyond_road``,
+    ``road.start_beyond_road``).
 
     A start with its body over an edge (a recording's car a few centimetres
     over a lanelet's bound) may move back onto the road or keep its depth,
     not go deeper; moving back, the rear corners swing out as the body turns
-    (``graph.body_extent``), so while the step moves toward the road only
+    (``road.body_extent``), so while the step moves toward the road only
     its unturned body's depth counts (the planner's ``graph.lateral_window``
     keeps the same rule). Without this every plan from such a
     start breaks the rule at its first step, and the closed loop's fail-safe
@@ -162,13 +162,13 @@ def off_road(
       position: (..., 2) (s, d) [m]; velocity: (..., 2) (s_dot, d_dot), the
         step's mean [m/s].
     """
-    start = graph.start_beyond_road(scenario)  # (2,): the lower edge, the upper
+    start = road.start_beyond_road(scenario)  # (2,): the lower edge, the upper
     allowed = start + tol
     # away from each edge: the lower one's is +d, the upper one's -d
     toward_road = jnp.stack([velocity[..., 1] > 0.0, velocity[..., 1] < 0.0], -1)
-    unturned = graph.beyond_road(position, None, scenario)
+    unturned = road.beyond_road(position, None, scenario)
     swinging_back = (start > 0.0) & toward_road & (unturned <= allowed)
-    over = (graph.beyond_road(position, velocity, scenario) > allowed) & ~swinging_back
+    over = (road.beyond_road(position, velocity, scenario) > allowed) & ~swinging_back
     return jnp.any(over, axis=-1)
 
 
