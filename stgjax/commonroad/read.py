@@ -14,7 +14,6 @@ from commonroad_dc.feasibility.vehicle_dynamics import VehicleDynamics
 
 import stgjax
 from stgjax.core import frenet
-from stgjax.core.frenet import resample
 from stgjax.core.types import Scenario
 
 VEHICLE = VehicleType.BMW_320i  # CommonRoad's vehicle type 2
@@ -66,7 +65,7 @@ def smooth(xy: np.ndarray, sigma: float = SMOOTHING) -> np.ndarray:
     that follows it exactly must steer faster than its steering rate allows.
     Smoothing over a few metres moves a highway's centre line by
     sigma^2 kappa / 2 (a few centimetres at a 200 m radius)."""
-    dense = resample(xy, SPACING / 4)
+    dense = frenet.resample(xy, SPACING / 4)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
     # keep the ends in place: mirror the line through its end points
     lo, hi = 2 * dense[0] - dense[::-1], 2 * dense[-1] - dense[::-1]
@@ -148,7 +147,7 @@ def _ego_lanelet(net: Any, position: np.ndarray, heading: float) -> int:
 def _frenet_line(xy: np.ndarray, path: frenet.ReferencePath) -> np.ndarray:
     """(P, 2) Cartesian polyline -> its (Q, 2) (s, d) on ``path``, resampled and
     padded to ``MAX_POINTS`` first so that every call shares one compile."""
-    xy = resample(xy)[:MAX_POINTS]
+    xy = frenet.resample(xy, SPACING)[:MAX_POINTS]
     padded = np.concatenate([xy, np.repeat(xy[-1:], MAX_POINTS - len(xy), 0)])
     return np.asarray(frenet.to_frenet(jnp.asarray(padded, jnp.float32), path))[: len(xy)]
 
@@ -295,7 +294,7 @@ def read(
     first = _ego_lanelet(net, position, heading)
     ahead = max(v0, 10.0) * (horizon * dt + duration) * 1.5 + 50.0
     ids, centre = _chain(net, first, position, ahead)
-    line = _window(resample(smooth(centre)), position, ahead)
+    line = _window(frenet.resample(smooth(centre), SPACING), position, ahead)
     path = frenet.ReferencePath.from_polyline(line, max_points=MAX_POINTS)
     s0, d0 = (float(x) for x in frenet.to_frenet(jnp.asarray(position, jnp.float32), path))
     rel = heading - float(frenet.heading(jnp.float32(s0), path))
