@@ -15,14 +15,18 @@ import pytest
 from stgjax.bench import plan as bench_plan
 from stgjax.bench import report
 from stgjax.bench import table as bench
+from stgjax.core import start
 
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("bench")
+    copy = tmp / "copy.msgpack"  # the shipped start, as another file
+    copy.write_bytes(start.SHIPPED.read_bytes())
     out = subprocess.run(
         [sys.executable, "-m", "stgjax.bench", "--quick", "--json", str(tmp / "b.json"),
-         "--out", str(tmp / "out"), "--cache", str(tmp / "cache"), "--start-seeds", "0,1"],
+         "--out", str(tmp / "out"), "--cache", str(tmp / "cache"), "--start-seeds", "0,1",
+         "--weights", f"shipped,{copy}"],
         capture_output=True, text=True, timeout=1500,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr[-3000:]
@@ -75,6 +79,13 @@ def test_quick_json_matches_the_schema(quick):
     for r in report["start_seed_spread"].values():
         assert len(r["better_than_mfp"]) == 2 and r["spread"][0] >= 0
     assert "## Start-seed spread" in (tmp / "out" / "report.md").read_text()
+    # --weights shipped,<a copy of it>: both files listed, Table II from the
+    # package's; the same weights from another file plan every scenario alike
+    assert report["config"]["weights"] == ["shipped", str(tmp / "copy.msgpack")]
+    assert report["config"]["planner"]["optimiser"]["weights"] is None
+    for r in report["weights_spread"].values():
+        assert len(r["better_than_mfp"]) == 2 and r["spread"] == [0.0, 0.0, 0.0]
+    assert "## Weights file spread" in (tmp / "out" / "report.md").read_text()
     # the paper's random start beside the default (the trained start)
     for per in report["starts"]["densities"].values():
         assert list(per) == ["default", "random start"]

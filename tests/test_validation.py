@@ -177,6 +177,8 @@ def _cli(*args, env=None):
         (["--seed", str(2**32)], "--seed"),
         (["--start-seeds", "0,0"], "--start-seeds [0, 0]: distinct"),
         (["--start-seeds", "0,x"], "--start-seeds '0,x': give integers"),
+        (["--weights", "shipped,shipped"], "--weights ['shipped', 'shipped']: distinct"),
+        (["--weights", "no-such.msgpack"], "--weights no-such.msgpack: OptimiserConfig"),
     ],
 )
 def test_bench_arguments_are_checked_before_any_work(tmp_path, capsys, args, match):
@@ -185,6 +187,20 @@ def test_bench_arguments_are_checked_before_any_work(tmp_path, capsys, args, mat
         bench.parse(["--cache", str(tmp_path / "cache"), "--out", str(tmp_path), *args])
     assert exit_.value.code == 2 and match in capsys.readouterr().err
     assert not (tmp_path / "cache").exists()
+
+
+def test_bench_weights_of_another_network_are_refused_by_name(tmp_path, capsys):
+    from stgjax.core import start
+    from stgjax.core.config import ModelConfig
+
+    # the shipped weights, saved as a network of another width
+    shipped = start.read(start.SHIPPED)
+    other = tmp_path / "other.msgpack"
+    start.save(other, shipped["variables"], ModelConfig(width=32))
+    with pytest.raises(SystemExit) as exit_:
+        bench.parse(["--out", str(tmp_path), "--weights", f"shipped,{other}"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and f"--weights {other}" in err and "width=32" in err
 
 
 def test_bench_unwritable_out_fails_before_any_work(tmp_path, capsys):

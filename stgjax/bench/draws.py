@@ -1,7 +1,7 @@
 """The bench's studies of the start and the draw, beside Table II: the
 default start against the paper's random start (``starts``), the gap of each
 to a reference with ~10x the compute, and the spread of STG's U_total over
-planner keys and start seeds (``spread``).
+planner keys, start seeds and start weights files (``spread``).
 """
 
 from __future__ import annotations
@@ -70,6 +70,23 @@ def starts(
 def seeded(cfg, seed: int):
     """``cfg`` with ``OptimiserConfig.start_seed = seed``."""
     return cfg.replace(optimiser=dataclasses.replace(cfg.optimiser, start_seed=seed))
+
+
+SHIPPED = "shipped"  # the package's weights file, in ``--weights``
+
+
+def weighted(cfg, weights: str):
+    """``cfg`` starting from the weights file ``weights`` (``SHIPPED``: the
+    package's)."""
+    path = None if weights == SHIPPED else weights
+    return cfg.replace(optimiser=dataclasses.replace(cfg.optimiser, weights=path))
+
+
+def with_weights(all_sc, cfg, key, weights: str):
+    """STG's plans of every scenario from the start weights file ``weights``."""
+    from stgjax.core import parallel
+
+    return parallel.plan_batch(all_sc, weighted(cfg, weights), key)
 
 
 def with_start_seed(all_sc, cfg, key, seed: int):

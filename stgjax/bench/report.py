@@ -176,6 +176,7 @@ def markdown(report: dict) -> str:
             for title, field, spread in (
                 ("Key", "key", "key_spread"),
                 ("Start-seed", "start_seed", "start_seed_spread"),
+                ("Weights file", "weight", "weights_spread"),
             )
             if report.get(spread)
             for line in (

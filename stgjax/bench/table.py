@@ -52,12 +52,14 @@ class BenchConfig:
     keys: tuple[int, ...] | None = None  # planner PRNG keys (None: the seed); the first: Table II's
     # OptimiserConfig.start_seed values (None: the config's); the first is Table II's
     start_seeds: tuple[int, ...] | None = None
+    # start weights files ("shipped": the package's; None: it); the first is Table II's
+    weights: tuple[str, ...] | None = None
     random_start: bool = True  # also STG from the paper's random start, beside the default
     reference: bool = False  # the gap to a reference with ~10x the compute
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> BenchConfig:
-        lists = {"keys", "start_seeds"}
+        lists = {"keys", "start_seeds", "weights"}
         flags = {"figures", "densities", "random_start", *lists}
         names = {f.name for f in dataclasses.fields(cls)} - flags
         return cls(
@@ -74,6 +76,8 @@ class BenchConfig:
         cfg = stgjax.PlannerConfig(virtual_nodes=self.virtual_nodes)
         if self.start_seeds:
             cfg = draws.seeded(cfg, self.start_seeds[0])
+        if self.weights:
+            cfg = draws.weighted(cfg, self.weights[0])
         return cfg.replace(iters=self.iters) if self.iters else cfg
 
 
@@ -151,6 +155,12 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
         )
         positions = [draws.with_start_seed(all_sc, cfg, key, s).positions for s in seeds[1:]]
         seed_spread, phase = draws.spread(batches, all_sc, cfg, per_all, positions), "start_seeds"
+    files, weights_spread = bc.weights or (), None
+    if len(files) > 1:
+        again_from = ", ".join(files[1:])
+        clock.done(phase, f"STG: planning again with the starts of {again_from}", "weights")
+        positions = [draws.with_weights(all_sc, cfg, key, w).positions for w in files[1:]]
+        weights_spread, phase = draws.spread(batches, all_sc, cfg, per_all, positions), "weights"
     default = (per_all["STG"], plans, timing)
     starts, phase = draws.starts(
         bc, batches, all_sc, cfg, key, devices, clock, default, per_all, phase
@@ -179,6 +189,7 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
             "seed": bc.seed,
             "keys": list(keys),
             "start_seeds": list(seeds or (cfg.optimiser.start_seed,)),
+            "weights": list(files or (draws.SHIPPED,)),
             "iters": cfg.optimiser.iters,
             "virtual_nodes": cfg.virtual_nodes,
             "replan_iters": bc.replan_iters,
@@ -189,6 +200,7 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
         "starts": {k: v for k, v in starts.items() if k != "gaps"},
         "key_spread": spread,
         "start_seed_spread": seed_spread,
+        "weights_spread": weights_spread,
         "timing": dict(timing, phases_s=clock.phases),
         "paper": PAPER,
         "stg_failures": failures,
@@ -219,6 +231,13 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         help="comma list of OptimiserConfig.start_seed values (the draw of the starts' weights): "
         "STG is planned with each, one compile each, and the report gives the spread per "
         "scenario (the first seed's plans make Table II; default: the config's 0)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--weights", default=None,
+        help="comma list of start weights files (`python -m stgjax.train --out FILE`; "
+        f"'{draws.SHIPPED}': the package's): STG is planned from each, one compile each, and "
+        "the report gives the spread per scenario (the first file's plans make Table II; "
+        "default: the package's)",
     )  # fmt: skip
     parser.add_argument("--densities", default="low,medium,high", help="comma list")
     parser.add_argument(
@@ -285,6 +304,8 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         if not all(0 <= k < 2**32 for k in values) or len(set(values)) < len(values):
             parser.error(f"{name} {values}: distinct integers in [0, 2**32)")
         setattr(args, flag, values)
+    if args.weights is not None:
+        args.weights = _weights(parser, args.weights)
     if args.n_per_density <= 0:
         parser.error("--n-per-density must be positive")
     if args.iters is not None and args.iters <= 0:
@@ -309,6 +330,25 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
             parser.error(f"--process-id must be in 0..{args.num_processes - 1}")
         if args.devices is not None:
             parser.error("--devices is for one process; jax.distributed uses every device")
+
+
+def _weights(parser: argparse.ArgumentParser, given: str) -> list[str]:
+    """The ``--weights`` files, each read and checked against the planner's
+    network (``start.load``) before any work."""
+    from stgjax.core import start
+    from stgjax.core.config import ModelConfig
+
+    files = [w.strip() for w in given.split(",") if w.strip()]
+    if not files:
+        parser.error(f"--weights: give at least one file, e.g. {draws.SHIPPED},w1.msgpack")
+    if len(set(files)) < len(files):
+        parser.error(f"--weights {files}: distinct files")
+    for w in files:
+        try:
+            start.load(start.SHIPPED if w == draws.SHIPPED else w, ModelConfig())
+        except start.WeightsError as e:
+            parser.error(f"--weights {w}: {e}")
+    return files
 
 
 def main(argv: list[str] | None = None) -> int:
