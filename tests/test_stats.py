@@ -40,10 +40,12 @@ def test_median_interval_covers_the_median_and_shrinks_with_n():
 def test_key_spread_by_hand():
     u = np.array([[1.0, 5.0, 3.0], [2.0, 5.0, 1.0]])
     r = stats.key_spread(u, np.ones_like(u, bool), np.array([1.5, 4.0, 2.0]), np.ones(3, bool))
-    assert r["spread"][0] == 1.0  # spreads 1, 0, 2
+    assert r["spread"][0] == 1.0 and r["max"] == 2.0  # spreads 1, 0, 2
     assert r["median"] == [3.0, 2.0]
     assert r["below_mfp"] == pytest.approx([1 / 3, 1 / 3])  # 1 < 1.5; 1 < 2
     assert r["better_than_mfp"] == pytest.approx([1 / 3, 1 / 3])  # all feasible: the same
+    row = stats.spread_markdown([0, 1], {"low": r}).splitlines()[-1]
+    assert row.split(" | ")[2] == "2.0"  # the max spread, beside the median's interval
     # key 0's first plan infeasible, MFP's second and third infeasible: key 0 wins
     # scenarios 1 and 2 (only its plan is feasible), key 1 wins 1 and 2 as well
     ok = np.array([[False, True, True], [True, True, True]])

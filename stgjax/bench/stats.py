@@ -142,7 +142,8 @@ def key_spread(
         (n,) bool, whether MFP's plan is feasible.
 
     Returns: ``spread``, the median over scenarios of max - min U_total
-    across keys (with its bootstrap interval); per key, the median U_total
+    across keys (with its bootstrap interval), and ``max``, its largest
+    scenario's; per key, the median U_total
     of the feasible plans, the share of scenarios below MFP's U_total
     (``below_mfp``, feasibility ignored) and the share better than MFP's
     plan (``better_than_mfp``, ``better_share``).
@@ -150,8 +151,10 @@ def key_spread(
     u = np.asarray(u_total, float)
     ok = np.asarray(feasible, bool)
     mfp = np.asarray(mfp_u_total, float)
+    spread = u.max(0) - u.min(0)
     return dict(
-        spread=median_ci(u.max(0) - u.min(0)),
+        spread=median_ci(spread),
+        max=float(np.max(spread)),
         median=[float(np.median(x[f])) if f.any() else None for x, f in zip(u, ok, strict=True)],
         below_mfp=[float(np.mean(x < mfp)) for x in u],
         better_than_mfp=[better_share(x, f, mfp, mfp_feasible) for x, f in zip(u, ok, strict=True)],
@@ -164,13 +167,15 @@ def spread_markdown(values: list[int], per_density: dict, what: str = "Key") -> 
     ``values`` head the table."""
     w = what.lower()
     lines = [
-        f"| density | median spread of U_total over {w}s [95% CI] | median U_total per {w} "
-        f"| U_total below MFP per {w} | better than MFP per {w} (feasible first) |",
-        "|---|---|---|---|---|",
+        f"| density | median spread of U_total over {w}s [95% CI] | max spread "
+        f"| median U_total per {w} | U_total below MFP per {w} "
+        f"| better than MFP per {w} (feasible first) |",
+        "|---|---|---|---|---|---|",
     ]
     for density, r in per_density.items():
         med = ", ".join("-" if m is None else f"{m:.1f}" for m in r["median"])
         below = ", ".join(f"{b:.0%}" for b in r["below_mfp"])
         better = ", ".join(f"{b:.0%}" for b in r["better_than_mfp"])
-        lines.append(f"| {density} | {_span(r['spread'])} | {med} | {below} | {better} |")
+        top = f"{r['max']:.1f}" if "max" in r else "-"  # reports before the max: "-"
+        lines.append(f"| {density} | {_span(r['spread'])} | {top} | {med} | {below} | {better} |")
     return f"{what}s {', '.join(map(str, values))}.\n\n" + "\n".join(lines)
