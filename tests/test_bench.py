@@ -84,7 +84,7 @@ def test_quick_json_matches_the_schema(quick):
     assert report["config"]["weights"] == ["shipped", str(tmp / "copy.msgpack")]
     assert report["config"]["planner"]["optimiser"]["weights"] is None
     for r in report["weights_spread"].values():
-        assert len(r["better_than_mfp"]) == 2 and r["spread"] == [0.0, 0.0, 0.0]
+        assert len(r["better_than_mfp"]) == 2 and r["spread"] == [0.0, 0.0, 0.0] and r["max"] == 0
     assert "## Weights file spread" in (tmp / "out" / "report.md").read_text()
     # the paper's random start beside the default (the trained start)
     for per in report["starts"]["densities"].values():
