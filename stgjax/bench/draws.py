@@ -96,6 +96,31 @@ def with_start_seed(all_sc, cfg, key, seed: int):
     return parallel.plan_batch(all_sc, seeded(cfg, seed), key)
 
 
+def spreads(bc, batches, all_sc, cfg, key, again, per_all, clock) -> tuple[dict, str]:
+    """STG planned again with each further draw the command names, and the
+    spread of U_total per density (``spread``): ``key_spread`` over
+    ``--keys`` (``again(key)``: the restarts' key), ``start_seed_spread``
+    over ``--start-seeds`` and ``weights_spread`` over ``--weights`` (None
+    where the command names one value); and the last phase."""
+    import jax
+
+    out, phase = {}, "metrics"
+    for name, tag, values, words, replanned in (
+        ("key_spread", "keys", bc.keys or (), "keys", lambda k: again(jax.random.key(k))),
+        ("start_seed_spread", "start_seeds", bc.start_seeds or (), "start seeds",
+         lambda s: with_start_seed(all_sc, cfg, key, s)),
+        ("weights_spread", "weights", bc.weights or (), "the starts of",
+         lambda w: with_weights(all_sc, cfg, key, w)),
+    ):  # fmt: skip
+        out[name] = None
+        if len(values) > 1:
+            again_with = ", ".join(map(str, values[1:]))
+            clock.done(phase, f"STG: planning again with {words} {again_with}", tag)
+            positions = [replanned(v).positions for v in values[1:]]
+            out[name], phase = spread(batches, all_sc, cfg, per_all, positions), tag
+    return out, phase
+
+
 def spread(batches, all_sc, cfg, per_all, positions: list) -> dict:
     """``stats.key_spread`` per density: Table II's STG plans and STG planned
     again with each of ``positions`` ((n, N+1, 2) [m] each: another key or

@@ -140,27 +140,7 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
     per_all["MFP"]["feasible"] &= np.asarray(mfp_plans.found)
     results, per_scenario, failures = per_density(batches, per_all)
     statistics = stats.report(per_scenario, SCORES, ("MFP", "SL2015"))
-    spread, seed_spread, phase = None, None, "metrics"
-    if len(keys) > 1:
-        clock.done(phase, f"STG: planning again with keys {', '.join(map(str, keys[1:]))}", "keys")
-        positions = [again(jax.random.key(k)).positions for k in keys[1:]]
-        spread, phase = draws.spread(batches, all_sc, cfg, per_all, positions), "keys"
-    seeds = bc.start_seeds or ()
-    if len(seeds) > 1:
-        clock.done(
-            phase,
-            f"STG: planning again with start seeds {', '.join(map(str, seeds[1:]))} (a compile "
-            "each)",
-            "start_seeds",
-        )
-        positions = [draws.with_start_seed(all_sc, cfg, key, s).positions for s in seeds[1:]]
-        seed_spread, phase = draws.spread(batches, all_sc, cfg, per_all, positions), "start_seeds"
-    files, weights_spread = bc.weights or (), None
-    if len(files) > 1:
-        again_from = ", ".join(files[1:])
-        clock.done(phase, f"STG: planning again with the starts of {again_from}", "weights")
-        positions = [draws.with_weights(all_sc, cfg, key, w).positions for w in files[1:]]
-        weights_spread, phase = draws.spread(batches, all_sc, cfg, per_all, positions), "weights"
+    spreads, phase = draws.spreads(bc, batches, all_sc, cfg, key, again, per_all, clock)
     default = (per_all["STG"], plans, timing)
     starts, phase = draws.starts(
         bc, batches, all_sc, cfg, key, devices, clock, default, per_all, phase
@@ -188,8 +168,8 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
             "densities": list(bc.densities),
             "seed": bc.seed,
             "keys": list(keys),
-            "start_seeds": list(seeds or (cfg.optimiser.start_seed,)),
-            "weights": list(files or (draws.SHIPPED,)),
+            "start_seeds": list(bc.start_seeds or (cfg.optimiser.start_seed,)),
+            "weights": list(bc.weights or (draws.SHIPPED,)),
             "iters": cfg.optimiser.iters,
             "virtual_nodes": cfg.virtual_nodes,
             "replan_iters": bc.replan_iters,
@@ -198,9 +178,7 @@ def run(bc: BenchConfig | argparse.Namespace) -> dict:
         "results": results,
         "statistics": statistics,
         "starts": {k: v for k, v in starts.items() if k != "gaps"},
-        "key_spread": spread,
-        "start_seed_spread": seed_spread,
-        "weights_spread": weights_spread,
+        **spreads,
         "timing": dict(timing, phases_s=clock.phases),
         "paper": PAPER,
         "stg_failures": failures,
