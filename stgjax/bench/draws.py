@@ -75,25 +75,15 @@ def seeded(cfg, seed: int):
 SHIPPED = "shipped"  # the package's weights file, in ``--weights``
 
 
+def weights_file(weights: str) -> str | None:
+    """The ``OptimiserConfig.weights`` of a ``--weights`` entry (``SHIPPED``:
+    None, the package's file)."""
+    return None if weights == SHIPPED else weights
+
+
 def weighted(cfg, weights: str):
-    """``cfg`` starting from the weights file ``weights`` (``SHIPPED``: the
-    package's)."""
-    path = None if weights == SHIPPED else weights
-    return cfg.replace(optimiser=dataclasses.replace(cfg.optimiser, weights=path))
-
-
-def with_weights(all_sc, cfg, key, weights: str):
-    """STG's plans of every scenario from the start weights file ``weights``."""
-    from stgjax.core import parallel
-
-    return parallel.plan_batch(all_sc, weighted(cfg, weights), key)
-
-
-def with_start_seed(all_sc, cfg, key, seed: int):
-    """STG's plans of every scenario with ``OptimiserConfig.start_seed = seed``."""
-    from stgjax.core import parallel
-
-    return parallel.plan_batch(all_sc, seeded(cfg, seed), key)
+    """``cfg`` starting from the weights file ``weights`` (``weights_file``)."""
+    return cfg.replace(optimiser=dataclasses.replace(cfg.optimiser, weights=weights_file(weights)))
 
 
 def spreads(bc, batches, all_sc, cfg, key, again, per_all, clock) -> tuple[dict, str]:
@@ -104,13 +94,17 @@ def spreads(bc, batches, all_sc, cfg, key, again, per_all, clock) -> tuple[dict,
     where the command names one value); and the last phase."""
     import jax
 
+    from stgjax.core import parallel
+
+    def planned(configured):  # STG's plans of every scenario with another config
+        return lambda v: parallel.plan_batch(all_sc, configured(cfg, v), key)
+
     out, phase = {}, "metrics"
     for name, tag, values, words, replanned in (
         ("key_spread", "keys", bc.keys or (), "keys", lambda k: again(jax.random.key(k))),
         ("start_seed_spread", "start_seeds", bc.start_seeds or (), "start seeds",
-         lambda s: with_start_seed(all_sc, cfg, key, s)),
-        ("weights_spread", "weights", bc.weights or (), "the starts of",
-         lambda w: with_weights(all_sc, cfg, key, w)),
+         planned(seeded)),
+        ("weights_spread", "weights", bc.weights or (), "the starts of", planned(weighted)),
     ):  # fmt: skip
         out[name] = None
         if len(values) > 1:

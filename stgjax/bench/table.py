@@ -322,8 +322,8 @@ def _weights(parser: argparse.ArgumentParser, given: str) -> list[str]:
     if len(set(files)) < len(files):
         parser.error(f"--weights {files}: distinct files")
     for w in files:
-        try:
-            start.load(start.SHIPPED if w == draws.SHIPPED else w, ModelConfig())
+        try:  # read once: the planner's start.variables finds it cached
+            start.variables(draws.weights_file(w), ModelConfig())
         except start.WeightsError as e:
             parser.error(f"--weights {w}: {e}")
     return files
