@@ -3,6 +3,7 @@ it, and a short training run (``stgjax.core.start``, ``stgjax.train``)."""
 
 import dataclasses
 
+import flax.traverse_util
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -113,6 +114,40 @@ def test_the_trained_start_is_the_best_trained_network(trained):
     # and the random start is another plan
     other = stgjax.plan(sc, SMALL.replace(optimiser=dataclasses.replace(opt, start="random")))
     assert np.max(np.abs(np.asarray(other.positions) - np.asarray(p.positions))) > 1e-2
+
+
+def test_the_second_start_is_the_neutral_plan_of_the_trained_network_and_draws_nothing(trained):
+    # attempt 1 takes attempt 0's network (the best trained one) with its output
+    # layer zeroed (eq. 14: uniform softmax weights), so neither the start seed
+    # nor the key moves a default plan
+    path, variables, _ = trained
+    sc = traffic_scenario(3)
+    opt = dataclasses.replace(
+        SMALL.optimiser, start="trained", weights=str(path), starts=2, restarts=0
+    )
+    first, _ = optimise.attempt_start(
+        jnp.int32(0), sc, SMALL.replace(optimiser=opt), jax.random.key(0)
+    )
+    flat = flax.traverse_util.flatten_dict(first)
+    for seed, key in ((0, 0), (5, 9)):
+        cfg = SMALL.replace(optimiser=dataclasses.replace(opt, start_seed=seed))
+        second, _ = optimise.attempt_start(jnp.int32(1), sc, cfg, jax.random.key(key))
+        for name, leaf in flax.traverse_util.flatten_dict(second).items():
+            want = np.zeros_like(flat[name]) if "mlp1" in name else flat[name]
+            np.testing.assert_array_equal(np.asarray(leaf), want)
+    # the first start is one of the saved networks
+    saved = [jax.tree.map(lambda x, m=m: np.asarray(x[m]), variables) for m in range(2)]
+    leaves = jax.tree.leaves(first)
+    assert any(
+        all(np.array_equal(a, b) for a, b in zip(leaves, jax.tree.leaves(v), strict=True))
+        for v in saved
+    )
+    plans = [
+        stgjax.plan(sc, SMALL.replace(optimiser=dataclasses.replace(opt, start_seed=seed)))
+        for seed in (0, 5)
+    ]
+    assert int(plans[0].attempts) == 2
+    np.testing.assert_array_equal(np.asarray(plans[0].positions), np.asarray(plans[1].positions))
 
 
 def test_train_config_refuses_bad_fields():

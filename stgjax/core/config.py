@@ -159,7 +159,8 @@ class OptimiserConfig:
         times.
       starts: initialisations always optimised, the best plan kept: (1) the
         first start (``start``; with ``pull > 0`` the neutral plan pulled
-        toward MFP's), (2) the neutral plan (``optimise.neutral``), (3 on)
+        toward MFP's), (2) the neutral plan (``optimise.neutral``; with the
+        trained start that network's, so the default draws nothing), (3 on)
         random weights from ``fold_in(key(start_seed), r)``, not from the
         caller's key.
       start_seed: the seed of the random starts' weights (default 0).

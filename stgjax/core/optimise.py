@@ -2,7 +2,7 @@
 
 ``attempt_start`` gives attempt r's weights: the best trained network
 (``trained_start``, from ``stgjax.core.start``), the neutral plan
-(``neutral``) or random weights drawn from ``attempt_key``; ``optimise``
+(``neutral``, of the trained network or of random weights) or random weights drawn from ``attempt_key``; ``optimise``
 takes up to K Adam steps (``optimiser``) from them, keeps the best iterate
 (``better``: feasible first, then the lower objective) and stops once the
 objective has converged. ``planner.plan_scenario`` runs the attempts.
@@ -68,15 +68,19 @@ def attempt_start(
     """The weights and Adam state attempt ``r`` starts from (``plan_scenario``):
     r = 0 the best trained start (``start="trained"``: ``trained_start``), else the
     neutral plan with ``pull > 0`` (pulled toward MFP's, ``optimise``), else
-    random weights; r = 1 the neutral plan (``neutral``); r >= 2 random
-    weights, all drawn from ``attempt_key``. (r < 0, a warm attempt, takes
+    random weights; r = 1 the neutral plan (``neutral``): with
+    ``start="trained"`` of r = 0's network, so that no draw moves a default
+    plan, else of random weights; r >= 2 random weights; the random weights
+    all drawn from ``attempt_key``. (r < 0, a warm attempt, takes
     r = 0's shapes.)"""
     o = cfg.optimiser
     trained = o.start == "trained"
     centred = (r == 1) | ((r == 0) & (o.pull > 0) & (not trained))
     params, _ = init_params(scenario, cfg, attempt_key(r, cfg, key), centred)
-    if trained:
-        params = jax.lax.cond(r == 0, lambda: trained_start(scenario, cfg, params), lambda: params)
+    if trained:  # r = 1: the neutral plan of the trained start's network, no draw
+        on = (r == 0) | (r == 1)
+        params = jax.lax.cond(on, lambda: trained_start(scenario, cfg, params), lambda: params)
+        params = neutral(params, r == 1)
     return params, optimiser(cfg).init(params)
 
 

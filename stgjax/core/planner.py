@@ -11,7 +11,7 @@ over a batch and ``replay.drive`` in receding horizon.
 "Online" means each scenario's plan is optimised for that scenario: the
 weights start from the trained start (``stgjax.core.start``: networks fitted
 offline to the same objective over many SUMO scenarios, the best of them on
-this scenario) and the neutral plan, or with ``start="random"`` from drawn
+this scenario) and the neutral plan of that network, or with ``start="random"`` from drawn
 weights as in the paper (``optimise.attempt_start``; the starts' draws come from
 ``start_seed``, not from the caller's key, which draws only the restarts),
 and are fitted to that scenario's own rollout. Replanning warm-starts from
@@ -66,7 +66,8 @@ def plan_scenario(
     best trained network (``optimise.trained_start``; with ``start="random"`` from random
     weights, or with ``pull > 0`` from the neutral plan pulled toward the
     best MFP candidate's plan, ``optimise.pull_target``), attempt 1 from the neutral
-    plan (``neutral``: the middle of every window, lane- and speed-keeping),
+    plan (``neutral``: the middle of every window, lane- and speed-keeping; of
+    attempt 0's network with the trained start, so no draw enters),
     the others from random weights (``optimise.attempt_start``). The starts' random weights
     are drawn from ``cfg.optimiser.start_seed``, the restarts' from ``key``
     (``optimise.attempt_key``): a plan that a start makes feasible does not depend
