@@ -2,10 +2,11 @@
 
 ``attempt_start`` gives attempt r's weights: the best trained network
 (``trained_start``, from ``stgjax.core.start``), the neutral plan
-(``neutral``, of the trained network or of random weights) or random weights drawn from ``attempt_key``; ``optimise``
-takes up to K Adam steps (``optimiser``) from them, keeps the best iterate
-(``better``: feasible first, then the lower objective) and stops once the
-objective has converged. ``planner.plan_scenario`` runs the attempts.
+(``neutral``, of that network or of random weights) or random weights
+drawn from ``attempt_key``; ``optimise`` takes up to K Adam steps
+(``optimiser``) from them, keeps the best iterate (``better``: feasible
+first, then the lower objective) and stops once the objective has
+converged. ``planner.plan_scenario`` runs the attempts.
 """
 
 from __future__ import annotations

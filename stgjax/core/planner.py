@@ -11,9 +11,10 @@ over a batch and ``replay.drive`` in receding horizon.
 "Online" means each scenario's plan is optimised for that scenario: the
 weights start from the trained start (``stgjax.core.start``: networks fitted
 offline to the same objective over many SUMO scenarios, the best of them on
-this scenario) and the neutral plan of that network, or with ``start="random"`` from drawn
-weights as in the paper (``optimise.attempt_start``; the starts' draws come from
-``start_seed``, not from the caller's key, which draws only the restarts),
+this scenario) and the neutral plan of that network, or with
+``start="random"`` from drawn weights as in the paper
+(``optimise.attempt_start``; the starts' draws come from ``start_seed``,
+not from the caller's key, which draws only the restarts),
 and are fitted to that scenario's own rollout. Replanning warm-starts from
 the previous weights (``replanning``).
 """
