@@ -64,7 +64,7 @@ def attempt_key(r: jax.Array, cfg: PlannerConfig, key: jax.Array) -> jax.Array:
 
 
 def attempt_start(
-    r: jax.Array, scenario: Scenario, cfg: PlannerConfig, key: jax.Array
+    r: jax.Array, scenario: Scenario, cfg: PlannerConfig, key: jax.Array, first: Any = None
 ) -> tuple[Any, Any]:
     """The weights and Adam state attempt ``r`` starts from (``plan_scenario``):
     r = 0 the best trained start (``start="trained"``: ``trained_start``), else the
@@ -73,14 +73,21 @@ def attempt_start(
     ``start="trained"`` of r = 0's network, so that no draw moves a default
     plan, else of random weights; r >= 2 random weights; the random weights
     all drawn from ``attempt_key``. (r < 0, a warm attempt, takes
-    r = 0's shapes.)"""
+    r = 0's shapes.)
+
+    ``first``: attempt 0's weights when they are already made
+    (``plan_scenario`` carries them), so that r = 1 does not roll the
+    trained networks out again; None: made here."""
     o = cfg.optimiser
     trained = o.start == "trained"
     centred = (r == 1) | ((r == 0) & (o.pull > 0) & (not trained))
     params, _ = init_params(scenario, cfg, attempt_key(r, cfg, key), centred)
     if trained:  # r = 1: the neutral plan of the trained start's network, no draw
-        on = (r == 0) | (r == 1)
+        again = r == 1 if first is None else False
+        on = (r == 0) | again
         params = jax.lax.cond(on, lambda: trained_start(scenario, cfg, params), lambda: params)
+        if first is not None:
+            params = pick(r == 1, first, params)
         params = neutral(params, r == 1)
     return params, optimiser(cfg).init(params)
 

@@ -83,39 +83,42 @@ def plan_scenario(
     """
     o = cfg.optimiser
 
-    def attempt(r):
-        params, opt_state = optimise.attempt_start(r, scenario, cfg, key)
+    def attempt(r, start0=None):
+        params, opt_state = optimise.attempt_start(r, scenario, cfg, key, start0)
         pull = optimise.pull_target(r, scenario, cfg) if o.pull > 0 else None  # else no MFP
+        start = params  # attempt 0's, for attempt 1 (optimise.attempt_start's ``first``)
         if warm is None:
-            return optimise.optimise(params, opt_state, scenario, cfg, pull=pull).replace(
-                attempts=r + 1
-            )
+            out = optimise.optimise(params, opt_state, scenario, cfg, pull=pull)
+            return out.replace(attempts=r + 1), start
         hot = warm.on & (r < 0)
         params, opt_state = optimise.pick(hot, (warm.params, warm.opt_state), (params, opt_state))
         budget = jnp.where(hot, warm.iters, o.iters)
         out = optimise.optimise(params, opt_state, scenario, cfg, budget=budget, pull=pull)
-        return out.replace(attempts=r + 1)
+        return out.replace(attempts=r + 1), start
 
     def needed(carry):
-        r, plan, held = carry
+        r, plan, held, _ = carry
         more = (r < o.starts) | ((~plan.feasible) & (r <= max(o.restarts, o.starts - 1)))
         return (r < 0) | (more & ~held)
 
     def again(carry):
-        r, plan, held = carry
-        new = attempt(r)
+        r, plan, held, start0 = carry
+        new, start = attempt(r, start0)
         kept = optimise.pick(
             optimise.better(new.feasible, new.objective, plan.feasible, plan.objective), new, plan
         )
         held |= (r < 0) & new.feasible  # the warm plan is feasible: no plan from scratch
-        return r + 1, kept.replace(steps=plan.steps + new.steps, attempts=r + 1), held
+        start0 = optimise.pick(r == 0, start, start0)
+        return r + 1, kept.replace(steps=plan.steps + new.steps, attempts=r + 1), held, start0
 
-    shapes = jax.eval_shape(attempt, jnp.int32(0))
+    shapes, like = jax.eval_shape(attempt, jnp.int32(0))
     empty = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
     inf = jnp.full((), jnp.inf, shapes.objective.dtype)  # float32, or float64 under x64
     empty = empty.replace(objective=inf, feasible=jnp.bool_(False))
     first = jnp.int32(0) if warm is None else jnp.where(warm.on, -1, 0).astype(jnp.int32)
-    _, plan, _ = jax.lax.while_loop(needed, again, (first, empty, jnp.bool_(False)))
+    start = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), like)
+    carry = (first, empty, jnp.bool_(False), start)
+    _, plan, _, _ = jax.lax.while_loop(needed, again, carry)
     return plan
 
 
