@@ -22,7 +22,11 @@ two starts without the MFP start (the paired time ratio); ``converge`` more
 steps per start (the spread over the draws against the time); ``stop`` the
 early stop's patience and tolerance; ``lr`` Adam's learning rate (steps used
 against plan quality); ``model`` the network's size (``MODELS``).
-Prints a Markdown table per study."""
+Prints a Markdown table per study. ``--reference`` adds each row's gap to the
+bench's reference (``stgjax.bench.plan.reference_u``); ``--reference-floor``
+first prints that reference's own gap, and a second one's (start seeds 5-8),
+to the best of both: a gap the reference itself does not meet is no target
+for the default (``--study ''`` prints only that)."""
 
 from __future__ import annotations
 
@@ -77,18 +81,48 @@ def plans(cfg, batches, key):
     return out
 
 
-def reference(batches, base):
+SECOND_DRAWS = (5, 6, 7, 8)  # --reference-floor: a second reference, none of the bench's draws
+
+
+def reference(batches, base, draws=None):
     """{density: (n,)} the lowest feasible U_total (inf: none) of the bench's
     reference (``bench_plan.reference_config``: about 10x the default's
-    compute) from each of ``bench_plan.REFERENCE_DRAWS``."""
+    compute) from each start seed of ``draws`` (default
+    ``bench_plan.REFERENCE_DRAWS``)."""
     from stgjax.bench import plan as bench_plan
 
     best = {d: np.full(b.ego.shape[0], np.inf) for d, b in batches.items()}
-    for k in bench_plan.REFERENCE_DRAWS:
+    for k in bench_plan.REFERENCE_DRAWS if draws is None else draws:
         cfg = bench_plan.reference_config(base, k)
         for d, (u, ok) in plans(cfg, batches, jax.random.key(k)).items():
             best[d] = np.minimum(best[d], np.where(ok, u, np.inf))
     return best
+
+
+def cached_reference(batches, base, seed: int, n: int, draws=None):
+    """``reference``, computed once per (seed, n, draws) and kept in ``results/``."""
+    tag = "" if draws is None else "-draws" + "-".join(map(str, draws))
+    path = Path("results") / f"reference-seed{seed}-n{n}{tag}.npz"
+    if path.exists():
+        with np.load(path) as z:
+            return {d: z[d] for d in DENSITIES}
+    from stgjax.core import atomic
+
+    ref = reference(batches, base, draws)
+    with atomic.replacing(path) as tmp:  # never a half-written cache
+        np.savez(tmp, **ref)
+    return ref
+
+
+def floor_lines(first, second) -> list[str]:
+    """The gap of each reference to the best of both, per density: how far a
+    reference itself is from the best plan found (the gap's noise floor)."""
+    out = []
+    for d in first:
+        best = np.minimum(first[d], second[d])
+        a, b = (gap_cells(r, np.isfinite(r), best) for r in (first[d], second[d]))
+        out.append(f"- {d}: the reference {a}; the second reference {b}")
+    return out
 
 
 def gap_cells(u, ok, ref) -> str:
@@ -203,6 +237,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         "--programs", default="1:15:5",
         help="--study weights: starts:K:patience of each row, comma list (e.g. 1:15:5,2:15:5)",
     )  # fmt: skip
+    ap.add_argument(
+        "--reference-floor", action="store_true",
+        help="the gap of the reference itself (implies --reference) to a second one (start "
+        "seeds 5-8): the gap's noise floor",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     if args.rounds < 1:
         ap.error(f"--rounds {args.rounds}: give at least 1 timed call per batch")
@@ -213,6 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
         jax.config.update("jax_num_cpu_devices", 2)
     import stgjax.scenarios
+    from stgjax.bench import plan as bench_plan
 
     args = parse(argv)
     if args.seed == 0:
@@ -222,15 +262,16 @@ def main(argv: list[str] | None = None) -> int:
     base = base.replace(optimiser=dataclasses.replace(base.optimiser, weights=files[0] or None))
     batches = scenarios(args.seed, args.n)
     ref = None
-    if args.reference:  # computed once per (seed, n) and kept
-        path = Path("results") / f"reference-seed{args.seed}-n{args.n}.npz"
-        if path.exists():
-            with np.load(path) as z:
-                ref = {d: z[d] for d in DENSITIES}
-        else:
-            ref = reference(batches, base)
-            path.parent.mkdir(exist_ok=True)
-            np.savez(path, **ref)
+    if args.reference or args.reference_floor:
+        ref = cached_reference(batches, base, args.seed, args.n)
+    if args.reference_floor:
+        second = cached_reference(batches, base, args.seed, args.n, SECOND_DRAWS)
+        print(
+            f"U_total gap (median / p90 / max) of the reference (start seeds "
+            f"{','.join(map(str, bench_plan.REFERENCE_DRAWS))}) and of a second one (start "
+            f"seeds {','.join(map(str, SECOND_DRAWS))}) to the best of both:"
+        )
+        print("\n".join(floor_lines(ref, second)) + "\n")
     mfp = mfp_scores(batches, base)
     draws = [int(k) for k in args.draws.split(",") if k.strip()] or [args.seed]
     mu = [np.median(mfp[d]["u"][mfp[d]["ok"]]) for d in DENSITIES]
@@ -247,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"MFP risk / discomfort / distance (low, medium, high): {'; '.join(cells)}\n")
     table = studies.studies(base, files, args.programs)
     header = HEADER + (GAP_HEADER if ref is not None else "")
-    for name in args.study.split(","):
+    for name in filter(None, args.study.split(",")):  # --study '': no study
         print(f"### {name}\n\n{header}\n|{'---|' * (12 + (ref is not None))}")
         kept: dict = {}
         for label, cfg in table[name]:

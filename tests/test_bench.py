@@ -111,6 +111,25 @@ def test_the_gap_to_the_reference_by_hand():
     assert o.patience > o.iters
 
 
+def test_the_reference_floor_by_hand(monkeypatch):
+    # benchmarks/optimiser.py --reference-floor: each reference's gap to the best of both
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "optimiser.py"
+    monkeypatch.syspath_prepend(str(path.parent))  # its studies.py, as when run as a script
+    spec = importlib.util.spec_from_file_location("optimiser_study", path)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    assert not set(study.SECOND_DRAWS) & set(bench_plan.REFERENCE_DRAWS)
+    # best of both: 1, 3, 3, 2, so the first is 0, 2, 0, 2 behind and the second 1, 0, 0, 0
+    first = {"high": np.array([1.0, 5.0, 3.0, 4.0])}
+    second = {"high": np.array([2.0, 3.0, 3.0, 2.0])}
+    (line,) = study.floor_lines(first, second)
+    # median / p90 (linear, at 0.9 * 3 = 2.7 of the sorted gaps) / max by hand:
+    # (0, 0, 2, 2) -> 1.00 / 2.00 / 2.0; (0, 0, 0, 1) -> 0.00 / 0.70 / 1.0
+    assert line == "- high: the reference 1.00 / 2.00 / 2.0; the second reference 0.00 / 0.70 / 1.0"
+
+
 def test_the_plans_are_split_into_calls_of_one_size():
     for n, n_dev in [(300, 2), (3, 2), (1, 1), (301, 2), (100, 1), (7, 4)]:
         size, pieces = bench_plan.chunks(n, n_dev)
