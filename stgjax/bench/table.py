@@ -193,8 +193,9 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         help="scenarios per density",
     )  # fmt: skip
     parser.add_argument(
-        "--iters", type=int, default=None, help="optimiser steps K (None: PlannerConfig's 30)"
-    )
+        "--iters", type=int, default=None,
+        help="optimiser steps K per start (None: OptimiserConfig.iters)",
+    )  # fmt: skip
     parser.add_argument(
         "--seed", type=int, default=0, help="scenario seed, and the planner's key (its restarts)"
     )
