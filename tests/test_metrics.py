@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from conftest import T, constant_speed_actors
 
 import stgjax
@@ -104,3 +105,41 @@ def test_curvature_rate_limit_values():
             assert "curvature_rate_max" in str(err)
         else:
             raise AssertionError(f"curvature_rate_max={bad} was accepted")
+
+
+def _from_accelerations(sc, acc, dt=0.1):
+    """(N+1, 2) positions whose step-mean speeds change by acc (N, 2) over
+    each step's interval (``types.step_intervals``), from the ego's speed."""
+    from stgjax.core.types import step_intervals
+
+    reach = np.asarray(step_intervals(sc.instantaneous, acc.shape[0], dt))
+    vel = np.asarray(sc.ego[2:4]) + np.cumsum(acc * reach[:, None], axis=0)
+    return jnp.asarray(np.concatenate([[[0.0, 0.0]], np.cumsum(vel * dt, axis=0)]), jnp.float32)
+
+
+def test_smoothing_keeps_a_constant_acceleration_and_averages_a_wobble():
+    sc = stgjax.make_scenario([0.0, 0.0, 20.0, 0.0])
+    k = np.arange(1, 51)
+    # step 1 at -2 m/s^2, then a constant 1 m/s^2 along s and -0.2 along d
+    steady = np.stack([np.where(k == 1, -2.0, 1.0), np.full(50, -0.2)], 1)
+    pos = _from_accelerations(sc, steady)
+    np.testing.assert_allclose(metrics.smoothed(pos, sc, 0.1, 5), pos, atol=1e-4)
+    # a wobble of +-0.3 m/s^2 on it: the mean of 5 alternating steps is +-0.3 / 5
+    wobble = steady + np.where(k >= 2, 0.3 * (-1.0) ** k, 0.0)[:, None] * [1, 0]
+    out = metrics.smoothed(_from_accelerations(sc, wobble), sc, 0.1, 5)
+    _, acc, jerk = metrics.kinematics(out, sc, 0.1)
+    np.testing.assert_allclose(out[:2], pos[:2], atol=1e-5)  # step 1 kept
+    want = 1.0 + 0.06 * (-1.0) ** k[4:-3]  # steps 5..47, away from the held ends
+    np.testing.assert_allclose(acc[5:-3, 0], want, atol=2e-3)
+    np.testing.assert_allclose(acc[1:, 1], -0.2, atol=2e-3)  # d untouched
+    rough = metrics.kinematics(_from_accelerations(sc, wobble), sc, 0.1)[2]
+    # interior jerk 0.12 / 0.1 = 1.2 m/s^3 against the wobble's 6
+    np.testing.assert_allclose(np.abs(jerk[6:-3, 0]), 1.2, atol=0.05)
+    np.testing.assert_allclose(np.abs(rough[6:-3, 0]), 6.0, atol=0.05)
+
+
+def test_the_smoothing_window_is_checked():
+    for bad in (-1, 1, 2, 4):
+        with pytest.raises(ValueError, match="PlannerConfig.smooth"):
+            stgjax.PlannerConfig(smooth=bad)
+    assert stgjax.PlannerConfig(smooth=5).smooth == 5

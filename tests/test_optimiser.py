@@ -13,7 +13,7 @@ import pytest
 from conftest import SMALL, T, constant_speed_actors, traffic_scenario
 
 import stgjax
-from stgjax.core import behavior, metrics, objective, optimise, planner
+from stgjax.core import behavior, metrics, objective, optimise, planner, potentials
 from stgjax.core.model import STGNet
 from stgjax.core.types import DTT, Limits
 
@@ -431,3 +431,26 @@ def test_gap_speed_yields_to_a_faster_rear_and_the_window_is_continuous():
     np.testing.assert_allclose(windows[0], windows[1], atol=2e-3)
     # from 13.4 m/s the ego speeds up towards the floor at the doubled rate 4 m/s^2
     np.testing.assert_allclose(windows[0], [13.4136 + 0.4] * 2, atol=1e-3)
+
+
+def test_a_smoothed_plan_is_its_weights_rollout_smoothed():
+    cfg = SMALL.replace(smooth=5)
+    sc = traffic_scenario(3)
+    params, opt_state = optimise.init_params(sc, cfg, jax.random.key(0))
+    plan = optimise.optimise(params, opt_state, sc, cfg)
+    shifted, s0 = objective.shift(sc)
+    raw = objective.rollout(plan.params, shifted, cfg)  # the returned weights' own plan
+    smooth = metrics.smoothed(raw.positions, shifted, cfg.dt, 5)
+    assert bool(plan.feasible) and bool(metrics.is_feasible(smooth, shifted, cfg))
+    np.testing.assert_allclose(plan.positions, smooth.at[:, 0].add(s0), atol=1e-3)
+    # U_total and the kinematics are the returned plan's, the objective the rollout's
+    np.testing.assert_allclose(plan.loss, potentials.u_total(smooth, shifted, cfg), rtol=1e-5)
+    np.testing.assert_allclose(plan.objective, raw.loss, rtol=1e-5)
+    np.testing.assert_allclose(plan.jerk, metrics.kinematics(plan.positions, sc, cfg.dt)[2])
+    rough = stgjax.evaluate(raw.positions, shifted, cfg).discomfort
+    assert float(stgjax.evaluate(plan.positions, sc, cfg).discomfort) < float(rough)
+    # an infeasible plan is returned as the rollout made it
+    best = optimise.Best(
+        plan.params, raw.positions, raw.attention, raw.loss, raw.u_total, jnp.bool_(False), 0
+    )
+    np.testing.assert_array_equal(optimise.smoothed(best, shifted, cfg).positions, raw.positions)

@@ -61,10 +61,8 @@ class ModelConfig:
 
     def __post_init__(self):
         fields.positive(self, "n_virtual", minimum=2)
-        fields.positive(self, "width")
-        fields.positive(self, "heads")
-        fields.positive(self, "layers")
-        fields.positive(self, "mlp_hidden")
+        for name in ("width", "heads", "layers", "mlp_hidden"):
+            fields.positive(self, name)
         if self.width % self.heads:
             raise ValueError(
                 f"ModelConfig.width={self.width} must be divisible by heads={self.heads}"
@@ -293,6 +291,9 @@ class PlannerConfig:
         the plain distance. 0 (default): the rule as it is; the closed loop
         plans with 1 m (``control.closed_loop_config``), where the
         prediction is not the actors' future.
+      smooth: the plan's accelerations after step 1 averaged over this many
+        centred steps where the plan stays feasible (``metrics.smoothed``; the
+        objective stays the rollout's). 0 (default): the rollout; else odd >= 3.
       model, potential, optimiser, tolerance: nested settings.
     """
 
@@ -308,6 +309,7 @@ class PlannerConfig:
     edge_weight: float = 2.0
     safety: Literal["rss", "paper"] = "rss"
     safety_margin: float = 0.0
+    smooth: int = 0
     model: ModelConfig = ModelConfig()
     potential: PotentialConfig = PotentialConfig()
     optimiser: OptimiserConfig = OptimiserConfig()
@@ -332,6 +334,9 @@ class PlannerConfig:
         for name in ("comfort", "path_weight", "lane_weight", "edge_weight", "road_margin"):
             fields.positive(self, name, minimum=0.0)
         fields.positive(self, "safety_margin", minimum=0.0)
+        fields.integer(self, "smooth", 0)
+        if self.smooth == 1 or (self.smooth > 0 and self.smooth % 2 == 0):
+            raise ValueError(f"PlannerConfig.smooth={self.smooth} must be 0 (off) or odd >= 3")
         if self.heading_max is not None and not (0 < self.heading_max < np.pi / 2):
             raise ValueError(
                 f"PlannerConfig.heading_max={self.heading_max} must be in (0, pi/2) rad or None"

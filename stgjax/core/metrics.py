@@ -56,6 +56,26 @@ def kinematics(
     return vel, acc, jerk
 
 
+def smoothed(positions: jax.Array, scenario: Scenario, dt: float, steps: int) -> jax.Array:
+    """(N+1, 2) the plan with its accelerations after the first step averaged
+    over ``steps`` (odd) centred steps, the ends held, and the positions
+    integrated again from the ego's speed (the inverse of ``kinematics``).
+
+    Step 1's acceleration, so position 1, is kept; a plan of constant
+    acceleration is unchanged. It removes the step-to-step wobble of a
+    plan's acceleration, which the mean |J| (discomfort) counts in full.
+    """
+    vel, acc, _ = kinematics(positions, scenario, dt)
+    reach = step_intervals(scenario.instantaneous, positions.shape[0] - 1, dt)
+    h = steps // 2
+    tail = jnp.concatenate([acc[2:3].repeat(h, 0), acc[2:], acc[-1:].repeat(h, 0)])
+    n = acc.shape[0] - 2
+    mean = sum(tail[j : j + n] for j in range(steps)) / steps
+    acc = jnp.concatenate([acc[1:2], mean])  # (N, 2): steps 1..N
+    vel = vel[0] + jnp.cumsum(acc * reach[:, None], axis=0)
+    return jnp.concatenate([positions[:1], positions[0] + jnp.cumsum(vel * dt, axis=0)])
+
+
 def speeds_at_steps(positions: jax.Array, scenario: Scenario, dt: float) -> jax.Array:
     """(N+1, 2) the ego's velocity at each step k = 0..N [m/s].
 

@@ -5,8 +5,9 @@
 (``neutral``, of that network or of random weights) or random weights
 drawn from ``attempt_key``; ``optimise`` takes up to K Adam steps
 (``optimiser``) from them, keeps the best iterate (``better``: feasible
-first, then the lower objective) and stops once the objective has
-converged. ``planner.plan_scenario`` runs the attempts.
+first, then the lower objective), stops once the objective has converged
+and, with ``PlannerConfig.smooth``, returns it smoothed (``smoothed``).
+``planner.plan_scenario`` runs the attempts.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import jax.numpy as jnp
 import optax
 
 from stgjax.baselines import mfp
-from stgjax.core import metrics, objective, start
+from stgjax.core import metrics, objective, potentials, start
 from stgjax.core.config import PlannerConfig
 from stgjax.core.model import STGNet
 from stgjax.core.types import Plan, Scenario
@@ -236,8 +237,23 @@ def optimise(
     else:
         carry = jax.lax.while_loop(running, step, carry)
     it, p, s, best, history, _, _ = carry
-    best = keep(evaluate(p, it)[1][0], best)
+    best = smoothed(keep(evaluate(p, it)[1][0], best), shifted, cfg)
     return _as_plan(best, it, s, history, scenario, s0, cfg)
+
+
+def smoothed(best: Best, scenario: Scenario, cfg: PlannerConfig) -> Best:
+    """``best`` with its positions smoothed (``metrics.smoothed``, with
+    ``cfg.smooth`` > 0) where it is feasible and stays so, and their U_total;
+    its objective stays the rollout's."""
+    if not cfg.smooth:
+        return best
+    positions = metrics.smoothed(best.positions, scenario, cfg.dt, cfg.smooth)
+    ok = best.feasible & metrics.is_feasible(positions, scenario, cfg)
+    u_total = potentials.u_total(positions, scenario, cfg)
+    return best.replace(
+        positions=jnp.where(ok, positions, best.positions),
+        u_total=jnp.where(ok, u_total, best.u_total),
+    )
 
 
 def _as_plan(
