@@ -261,7 +261,8 @@ class Plan:
     """A planned trajectory of the ego.
 
     Attributes:
-      positions: (N+1, 2) (s, d), k = 0 is the ego's start [m].
+      positions: (N+1, 2) (s, d), k = 0 is the ego's start [m]: the best
+        iterate's rollout (smoothed with ``PlannerConfig.smooth``).
       velocities: (N+1, 2) (s_dot, d_dot) [m/s], by finite differences.
       accelerations: (N+1, 2) [m/s^2]; jerk: (N+1, 2) [m/s^3].
       attention: (N, A) ego<-actor attention coefficients (last layer, mean
