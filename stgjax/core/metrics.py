@@ -69,8 +69,8 @@ def smoothed(positions: jax.Array, scenario: Scenario, dt: float, steps: int) ->
     reach = step_intervals(scenario.instantaneous, positions.shape[0] - 1, dt)
     h = steps // 2
     tail = jnp.concatenate([acc[2:3].repeat(h, 0), acc[2:], acc[-1:].repeat(h, 0)])
-    n = acc.shape[0] - 2
-    mean = sum(tail[j : j + n] for j in range(steps)) / steps
+    total = jnp.cumsum(jnp.concatenate([jnp.zeros_like(tail[:1]), tail]), axis=0)
+    mean = (total[steps:] - total[:-steps]) / steps  # each window's sum, one op for any width
     acc = jnp.concatenate([acc[1:2], mean])  # (N, 2): steps 1..N
     vel = vel[0] + jnp.cumsum(acc * reach[:, None], axis=0)
     return jnp.concatenate([positions[:1], positions[0] + jnp.cumsum(vel * dt, axis=0)])
