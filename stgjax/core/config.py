@@ -293,7 +293,7 @@ class PlannerConfig:
         prediction is not the actors' future.
       smooth: the plan's accelerations after step 1 averaged over this many
         centred steps where the plan stays feasible (``metrics.smoothed``; the
-        objective stays the rollout's). 0 (default): the rollout; else odd >= 3.
+        objective stays the rollout's). 5 (default); 0: the rollout; else odd >= 3.
       model, potential, optimiser, tolerance: nested settings.
     """
 
@@ -309,7 +309,7 @@ class PlannerConfig:
     edge_weight: float = 2.0
     safety: Literal["rss", "paper"] = "rss"
     safety_margin: float = 0.0
-    smooth: int = 0
+    smooth: int = 5
     model: ModelConfig = ModelConfig()
     potential: PotentialConfig = PotentialConfig()
     optimiser: OptimiserConfig = OptimiserConfig()
