@@ -92,13 +92,14 @@ def test_a_short_training_run_lowers_the_objective_from_the_neutral_plan(trained
 def test_the_trained_start_is_the_best_trained_network(trained):
     # with a vanishing step size every iterate is the start: the plan is the
     # rollout of the best saved network (feasible first, then the lower
-    # objective; objective.rollout and evaluate, independent of the loop)
+    # objective; objective.rollout and evaluate, independent of the loop),
+    # unsmoothed (smooth=0; test_optimiser checks the smoothing)
     path, variables, _ = trained
     sc = traffic_scenario(3)
     opt = dataclasses.replace(
         SMALL.optimiser, start="trained", weights=str(path), learning_rate=1e-12, restarts=0
     )
-    cfg = SMALL.replace(optimiser=opt)
+    cfg = SMALL.replace(optimiser=opt, smooth=0)
     p = stgjax.plan(sc, cfg)
     shifted, s0 = objective.shift(sc)
     outs = [
@@ -112,7 +113,7 @@ def test_the_trained_start_is_the_best_trained_network(trained):
         np.asarray(p.positions), np.asarray(want.at[:, 0].add(s0)), atol=1e-3
     )
     # and the random start is another plan
-    other = stgjax.plan(sc, SMALL.replace(optimiser=dataclasses.replace(opt, start="random")))
+    other = stgjax.plan(sc, cfg.replace(optimiser=dataclasses.replace(opt, start="random")))
     assert np.max(np.abs(np.asarray(other.positions) - np.asarray(p.positions))) > 1e-2
 
 
