@@ -103,6 +103,12 @@ def test_the_gap_to_the_reference_by_hand():
     np.testing.assert_array_equal(g, [2.0, np.inf, 0.0])  # 10 - 8; infeasible; 7 is the best
     s = bench_plan.gap_summary(g)
     assert s["infeasible"] == 1 and s["median"] == 2.0 and s["max"] == np.inf
+    # ten gaps, two of them infeasible: the 90th percentile's rank 0.9 * 9 = 8.1
+    # lies between the two infinite ones, so it is inf (numpy's lerp: NaN);
+    # the median is 0
+    s = bench_plan.gap_summary(np.array([0.0] * 7 + [5.0, np.inf, np.inf]))
+    assert s["p90"] == np.inf and s["median"] == 0.0 and s["infeasible"] == 2
+    assert bench_plan.gap_summary(np.arange(11.0))["p90"] == 9.0  # rank 9 of 0..10
     # the reference: one random start, no MFP, 150 steps with no early stop
     import stgjax
 

@@ -265,10 +265,15 @@ def gap(u: np.ndarray, feasible: np.ndarray, reference: np.ndarray) -> np.ndarra
 
 
 def gap_summary(g: np.ndarray) -> dict[str, float]:
-    """Median, 90th percentile and max of a density's gaps, and the infeasible count."""
+    """Median, 90th percentile and max of a density's gaps, and the infeasible count.
+
+    A percentile that falls between two infinite gaps (infeasible plans) is
+    inf, where numpy's interpolation gives inf - inf = NaN."""
+    with np.errstate(invalid="ignore"):
+        p90 = float(np.percentile(g, 90))
     return {
         "median": float(np.median(g)),
-        "p90": float(np.percentile(g, 90)),
+        "p90": np.inf if np.isnan(p90) and not np.isnan(g).any() else p90,
         "max": float(np.max(g)),
         "infeasible": int(np.sum(~np.isfinite(g))),
     }
