@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import os
 import sys
 import time
@@ -99,10 +100,17 @@ def reference(batches, base, draws=None):
     return best
 
 
-def cached_reference(batches, base, seed: int, n: int, draws=None):
-    """``reference``, computed once per (seed, n, draws) and kept in ``results/``."""
+def reference_path(base, seed: int, n: int, draws=None) -> Path:
+    """``results/`` file of the reference of (seed, n, draws) planned with ``base``:
+    named by a hash of the config, so a changed objective or start computes anew."""
     tag = "" if draws is None else "-draws" + "-".join(map(str, draws))
-    path = Path("results") / f"reference-seed{seed}-n{n}{tag}.npz"
+    config = hashlib.sha256(repr(base).encode()).hexdigest()[:10]
+    return Path("results") / f"reference-seed{seed}-n{n}{tag}-{config}.npz"
+
+
+def cached_reference(batches, base, seed: int, n: int, draws=None):
+    """``reference``, computed once per (seed, n, draws, config) and kept in ``results/``."""
+    path = reference_path(base, seed, n, draws)
     if path.exists():
         with np.load(path) as z:
             return {d: z[d] for d in DENSITIES}

@@ -134,6 +134,15 @@ def test_the_reference_floor_by_hand(monkeypatch):
     # median / p90 (linear, at 0.9 * 3 = 2.7 of the sorted gaps) / max by hand:
     # (0, 0, 2, 2) -> 1.00 / 2.00 / 2.0; (0, 0, 0, 1) -> 0.00 / 0.70 / 1.0
     assert line == "- high: the reference 1.00 / 2.00 / 2.0; the second reference 0.00 / 0.70 / 1.0"
+    # the reference's cache is per config: another objective or start computes anew
+    import stgjax
+
+    base = stgjax.PlannerConfig()
+    path = study.reference_path(base, 303, 30)
+    assert path == study.reference_path(stgjax.PlannerConfig(), 303, 30)
+    assert path != study.reference_path(base.replace(smooth=0), 303, 30)
+    assert path != study.reference_path(base, 303, 30, study.SECOND_DRAWS)
+    assert path.parent.name == "results" and path.name.startswith("reference-seed303-n30-")
 
 
 def test_the_plans_are_split_into_calls_of_one_size():
