@@ -64,13 +64,9 @@ class ModelConfig:
         for name in ("width", "heads", "layers", "mlp_hidden"):
             fields.positive(self, name)
         if self.width % self.heads:
-            raise ValueError(
-                f"ModelConfig.width={self.width} must be divisible by heads={self.heads}"
-            )
-        if self.logit_norm is not None and not (
-            np.isfinite(self.logit_norm) and self.logit_norm > 0
-        ):
-            raise ValueError(f"ModelConfig.logit_norm={self.logit_norm} must be > 0 or None")
+            raise ValueError(f"ModelConfig.width={self.width} must divide by heads={self.heads}")
+        if self.logit_norm is not None:
+            fields.positive(self, "logit_norm")  # or None
         fields.choice(self, "attention", ("dense", "segment"))
 
 
@@ -147,9 +143,9 @@ class OptimiserConfig:
         package, ``start.SHIPPED``); its ``ModelConfig`` must be the
         planner's (``start.WeightsError`` otherwise).
       iters: K, the most Adam steps of an attempt inside the jitted plan.
-        The defaults (K = 10, patience 10, two starts: the trained start and
-        the neutral plan) refine the trained start in 20 steps per plan
-        (how they were chosen: ``docs/design.md``).
+        The defaults (K = 7, patience 10, two starts: the trained start and
+        the neutral plan) take 14 network steps per plan, and ``polish``
+        then refines the plan (how they were chosen: ``docs/design.md``).
       learning_rate: Adam step size.
       clip_norm: global gradient-norm clip applied before Adam.
       restarts: while no plan is feasible, optimise again from random weights
@@ -175,11 +171,14 @@ class OptimiserConfig:
       patience, tol: early stop: an attempt ends once its best objective
         (feasible first) has fallen by less than ``tol`` (relative) over
         ``patience`` consecutive steps; ``patience >= iters`` never stops early.
+      polish, polish_rate: the best attempt's plan is then refined in position
+        space (``stgjax.core.polish``): this many Adam steps at this rate
+        [m/s^2] from each of 9 candidate manoeuvres; 0 (or a ``safety_margin``): none.
     """
 
     start: Literal["trained", "random"] = "trained"
     weights: str | None = None
-    iters: int = 10
+    iters: int = 7
     learning_rate: float = 3e-3
     clip_norm: float = 10.0
     restarts: int = 2
@@ -190,11 +189,12 @@ class OptimiserConfig:
     pull_grid: MFPConfig = MFPConfig()
     patience: int = 10
     tol: float = 1e-3
+    polish: int = 100
+    polish_rate: float = 0.05
 
     def __post_init__(self):
-        for name, least in (("iters", 1), ("patience", 1), ("pull_steps", 1), ("starts", 1)):
-            fields.integer(self, name, least)
-        fields.integer(self, "restarts", 0)
+        for name in ("iters", "patience", "pull_steps", "starts", "restarts", "polish"):
+            fields.integer(self, name, 0 if name in ("restarts", "polish") else 1)
         fields.integer(self, "start_seed", 0, below=2**32)
         if self.start not in ("trained", "random"):
             raise ValueError(
@@ -210,8 +210,8 @@ class OptimiserConfig:
                 f"OptimiserConfig.pull_grid must be a stgjax.baselines.MFPConfig, got "
                 f"{type(self.pull_grid).__name__}"
             )
-        fields.positive(self, "learning_rate")
-        fields.positive(self, "clip_norm")
+        for name in ("learning_rate", "clip_norm", "polish_rate"):
+            fields.positive(self, name)
         fields.positive(self, "tol", minimum=0.0)
         if isinstance(self.pull, bool) or not isinstance(self.pull, numbers.Real):
             raise ValueError(f"OptimiserConfig.pull={self.pull!r} must be a float >= 0")
@@ -348,9 +348,9 @@ class PlannerConfig:
 
     def replace(self, **changes: Any) -> PlannerConfig:
         """A copy with top-level fields changed; ``iters=`` sets the optimiser's K."""
-        if "iters" in changes:
-            iters = changes.pop("iters")
-            changes["optimiser"] = dataclasses.replace(self.optimiser, iters=iters)
+        if "iters" in changes:  # (on the given optimiser, if one is given too)
+            o = changes.get("optimiser", self.optimiser)
+            changes["optimiser"] = dataclasses.replace(o, iters=changes.pop("iters"))
         return dataclasses.replace(self, **changes)
 
     def numbers(self) -> dict[str, Any]:

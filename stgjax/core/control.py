@@ -61,6 +61,9 @@ from stgjax.core.types import Scenario
 # prediction is not the actors' future (tuned on SUMO seed 5, 8 scenarios per
 # density, margins 0 / 1 / 2 m)
 CLOSED_LOOP_MARGIN = 1.0
+# K per start in closed loop: without the position-space refinement (the margin),
+# fewer network steps lose plan quality (docs/notes/research-log.md)
+CLOSED_LOOP_ITERS = 10
 # m, a scene whose ego is farther than this from where the plan put it has moved
 # its frame (or the world moved the ego): float round-off of a world that puts
 # the ego where it is told stays below it
@@ -70,11 +73,14 @@ FRAME_JUMP = 0.01
 def closed_loop_config(**changes: Any) -> PlannerConfig:
     """The planner's config for closed loop, the default of ``Controller``:
     ``PlannerConfig`` with the ``CLOSED_LOOP_MARGIN`` beyond the safe distance
-    (its heading bound is the default's). With the scenes of ``scene_at``'s
+    (its heading bound is the default's). With the margin there is no
+    position-space refinement (``optimise.polished``), so each start keeps
+    K = 10 network steps (``CLOSED_LOOP_ITERS``). With the scenes of ``scene_at``'s
     defaults (the acceleration and lateral speed held for 2 s), these are the
     settings every closed-loop benchmark drives with; ``changes`` are
     ``PlannerConfig.replace``'s."""
-    return PlannerConfig(safety_margin=CLOSED_LOOP_MARGIN).replace(**changes)
+    cfg = PlannerConfig(safety_margin=CLOSED_LOOP_MARGIN).replace(iters=CLOSED_LOOP_ITERS)
+    return cfg.replace(**changes)
 
 
 critical_jit = jax.jit(failsafe.critical)

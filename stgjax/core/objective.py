@@ -21,7 +21,7 @@ import flax.traverse_util
 import jax
 import jax.numpy as jnp
 
-from stgjax.core import behavior, graph, potentials
+from stgjax.core import behavior, graph, metrics, potentials
 from stgjax.core.config import PlannerConfig
 from stgjax.core.model import STGNet
 from stgjax.core.types import FSPS, Scenario, step_intervals
@@ -117,21 +117,42 @@ def rollout_sown(
     _, (ys, u_o, u_v, jerk, attention, sown) = jax.lax.scan(step, state0, xs)
     positions = jnp.concatenate([scenario.ego[None, :2], ys])
     u_total = jnp.sum(u_o + u_v)
-    # FSPS follows a path: its lateral offset from the path costs path_weight d^2;
-    # DTT keeps a lane: the offset from the nearest lane centre costs lane_weight
+    loss = with_penalties(u_total, ys[:, 1], jerk, scenario, cfg)
+    return Rollout(positions, u_o, u_v, jerk, attention, u_total, loss), sown
+
+
+def with_penalties(
+    u_total: jax.Array, d: jax.Array, jerk: jax.Array, scenario: Scenario, cfg: PlannerConfig
+) -> jax.Array:
+    """() the objective: ``u_total`` plus, for lateral positions ``d`` (N,)
+    [m] and jerks ``jerk`` (N, 2) [m/s^3] of steps 1..N, the comfort term
+    and in FSPS the offset from the path, in DTT from the nearest lane
+    centre (``lane_weight``) and beyond the outermost ones (``edge_weight``
+    more)."""
     fsps = scenario.task == FSPS
-    off_path = jnp.where(fsps, jnp.sum(ys[:, 1] ** 2), 0.0)
-    # (lane_weight) and, beyond the outermost lane centres, edge_weight more
-    off_lane = jnp.where(fsps, 0.0, jnp.sum(lane_offset(ys[:, 1], scenario) ** 2))
-    off_edge = jnp.where(fsps, 0.0, jnp.sum(beyond_lanes(ys[:, 1], scenario) ** 2))
-    loss = (
+    off_path = jnp.where(fsps, jnp.sum(d**2), 0.0)
+    off_lane = jnp.where(fsps, 0.0, jnp.sum(lane_offset(d, scenario) ** 2))
+    off_edge = jnp.where(fsps, 0.0, jnp.sum(beyond_lanes(d, scenario) ** 2))
+    return (
         u_total
         + cfg.comfort * jnp.sum(jerk**2)
         + cfg.path_weight * off_path
         + cfg.lane_weight * off_lane
         + cfg.edge_weight * off_edge
     )
-    return Rollout(positions, u_o, u_v, jerk, attention, u_total, loss), sown
+
+
+def loss_of_positions(
+    positions: jax.Array, scenario: Scenario, cfg: PlannerConfig
+) -> tuple[jax.Array, jax.Array]:
+    """(objective (), U_total ()) of a plan given by its positions (N+1, 2)
+    [m]: the rollout's ``loss`` and ``u_total`` recomputed from them
+    (Routine 1 from the plan's own states, ``potentials.u_total``; the
+    jerk by ``metrics.kinematics``), equal to the rollout's for its own
+    positions without ``safety_margin``."""
+    u_total = potentials.u_total(positions, scenario, cfg)
+    _, _, jerk = metrics.kinematics(positions, scenario, cfg.dt)
+    return with_penalties(u_total, positions[1:, 1], jerk[1:], scenario, cfg), u_total
 
 
 def lane_offset(d: jax.Array, scenario: Scenario) -> jax.Array:

@@ -6,7 +6,9 @@
 drawn from ``attempt_key``; ``optimise`` takes up to K Adam steps
 (``optimiser``) from them, keeps the best iterate (``better``: feasible
 first, then the lower objective), stops once the objective has converged
-and, with ``PlannerConfig.smooth``, returns it smoothed (``smoothed``).
+and, with ``PlannerConfig.smooth``, returns it smoothed (``smoothed``);
+``polished`` refines the best attempt's plan in position space
+(``stgjax.core.polish``).
 ``planner.plan_scenario`` runs the attempts.
 """
 
@@ -20,7 +22,7 @@ import jax.numpy as jnp
 import optax
 
 from stgjax.baselines import mfp
-from stgjax.core import metrics, objective, potentials, start
+from stgjax.core import metrics, objective, polish, potentials, start
 from stgjax.core.config import PlannerConfig
 from stgjax.core.model import STGNet
 from stgjax.core.types import Plan, Scenario
@@ -239,6 +241,37 @@ def optimise(
     it, p, s, best, history, _, _ = carry
     best = smoothed(keep(evaluate(p, it)[1][0], best), shifted, cfg)
     return _as_plan(best, it, s, history, scenario, s0, cfg)
+
+
+def polished(plan: Plan, scenario: Scenario, cfg: PlannerConfig) -> Plan:
+    """``plan`` refined in position space (``polish.polish``, with
+    ``optimiser.polish`` > 0) and smoothed again (``metrics.smoothed``, with
+    ``PlannerConfig.smooth``, where it stays feasible), where that is better
+    (``better``: its objective against the plan's) and feasible in the
+    scenario's own frame too (float32 rounding of s must not make a plan at
+    a limit infeasible). ``planner.plan_scenario`` and ``replan`` call it
+    once, on the plan of the best attempt.
+
+    Not with a ``safety_margin`` (the closed loop's): the refinement's test
+    is the plain feasibility test, and would spend the margin."""
+    if not cfg.optimiser.polish or cfg.safety_margin:
+        return plan
+    shifted, s0 = objective.shift(scenario)
+    positions, loss, u_total, ok = polish.polish(plan.positions.at[:, 0].add(-s0), shifted, cfg)
+    if cfg.smooth:
+        calm = metrics.smoothed(positions, shifted, cfg.dt, cfg.smooth)
+        calm_ok = ok & metrics.is_feasible(calm, shifted, cfg)
+        positions = jnp.where(calm_ok, calm, positions)
+        u_total = jnp.where(calm_ok, potentials.u_total(calm, shifted, cfg), u_total)
+    positions = positions.at[:, 0].add(s0)
+    ok &= metrics.is_feasible(positions, scenario, cfg)
+    take = better(ok, loss, plan.feasible, plan.objective)
+    vel, acc, jerk = metrics.kinematics(positions, scenario, cfg.dt)
+    new = plan.replace(
+        positions=positions, velocities=vel, accelerations=acc, jerk=jerk, loss=u_total,
+        objective=loss, feasible=ok,
+    )  # fmt: skip
+    return pick(take, new, plan)
 
 
 def smoothed(best: Best, scenario: Scenario, cfg: PlannerConfig) -> Best:

@@ -119,7 +119,7 @@ def plan_scenario(
     start = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), like)
     carry = (first, empty, jnp.bool_(False), start)
     _, plan, _, _ = jax.lax.while_loop(needed, again, carry)
-    return plan
+    return optimise.polished(plan, scenario, cfg)
 
 
 init_jit = jax.jit(optimise.init_params, static_argnames="cfg")

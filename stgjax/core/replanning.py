@@ -19,13 +19,16 @@ import jax.numpy as jnp
 
 from stgjax.core import checks
 from stgjax.core.config import PlannerConfig
-from stgjax.core.optimise import init_params, optimise
+from stgjax.core.optimise import init_params, optimise, polished
 from stgjax.core.planner import Warm, plan_scenario, split
 from stgjax.core.types import Plan, Scenario
 
 
 def _optimise_numbers(params, opt_state, scenario, numbers, cfg, differentiable):
-    return optimise(params, opt_state, scenario, cfg.with_numbers(numbers), differentiable)
+    cfg = cfg.with_numbers(numbers)
+    plan = optimise(params, opt_state, scenario, cfg, differentiable)
+    # a derivative through the plan is the network's: no refinement after it
+    return plan if differentiable else polished(plan, scenario, cfg)
 
 
 optimise_jit = jax.jit(_optimise_numbers, static_argnames=("cfg", "differentiable"))
