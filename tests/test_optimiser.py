@@ -229,9 +229,11 @@ def test_the_pull_takes_the_first_start_toward_the_best_mfp_candidate():
 def test_the_starts_keep_the_better_of_the_pulled_start_and_the_neutral_plan():
     sc = SCENARIOS[2]
     key = jax.random.key(0)
-    got = stgjax.plan(sc, PULL, key)
+    # the attempts' plans, without the refinement of the best one after them
+    pull = PULL.replace(optimiser=dataclasses.replace(PULL.optimiser, polish=0))
+    got = stgjax.plan(sc, pull, key)
     assert int(got.attempts) == 2
-    singles = [_attempt(jnp.int32(r), sc, PULL, key, True) for r in (0, 1)]
+    singles = [_attempt(jnp.int32(r), sc, pull, key, True) for r in (0, 1)]
     assert all(bool(p.feasible) for p in (got, *singles))
     want = min(float(p.objective) for p in singles)
     np.testing.assert_allclose(float(got.objective), want, rtol=1e-3)
@@ -245,7 +247,7 @@ def test_the_starts_keep_the_better_of_the_pulled_start_and_the_neutral_plan():
         actor_valid=sc.actor_valid[:, perm],
         actor_size=sc.actor_size[perm],
     )
-    again = stgjax.plan(permuted, PULL, key)
+    again = stgjax.plan(permuted, pull, key)
     np.testing.assert_allclose(again.positions, got.positions, rtol=0, atol=1e-6)
 
 

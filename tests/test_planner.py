@@ -195,9 +195,12 @@ def test_returned_plans_are_feasible_per_evaluate():
 
 
 def test_warm_replan_continues_from_the_weights():
+    # the network's plan, without the position-space refinement after it (its
+    # positions are then not the weights' rollout; test_polish checks it)
+    cfg = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, polish=0))
     sc = traffic_scenario(20)
-    first = stgjax.plan(sc, SMALL)
-    few = SMALL.replace(iters=3)
+    first = stgjax.plan(sc, cfg)
+    few = cfg.replace(iters=3)
     again = stgjax.replan(sc, few, first.params, first.opt_state)
     assert again.loss_history.shape == (3,)
     # it starts from the best weights: its first iterate is the first plan's,

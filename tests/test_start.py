@@ -93,11 +93,17 @@ def test_the_trained_start_is_the_best_trained_network(trained):
     # with a vanishing step size every iterate is the start: the plan is the
     # rollout of the best saved network (feasible first, then the lower
     # objective; objective.rollout and evaluate, independent of the loop),
-    # unsmoothed (smooth=0; test_optimiser checks the smoothing)
+    # unsmoothed (smooth=0; test_optimiser checks the smoothing) and unrefined
+    # (polish=0; test_polish checks the refinement)
     path, variables, _ = trained
     sc = traffic_scenario(3)
     opt = dataclasses.replace(
-        SMALL.optimiser, start="trained", weights=str(path), learning_rate=1e-12, restarts=0
+        SMALL.optimiser,
+        start="trained",
+        weights=str(path),
+        learning_rate=1e-12,
+        restarts=0,
+        polish=0,
     )
     cfg = SMALL.replace(optimiser=opt, smooth=0)
     p = stgjax.plan(sc, cfg)
