@@ -245,8 +245,9 @@ def optimise(
 
 def polished(plan: Plan, scenario: Scenario, cfg: PlannerConfig) -> Plan:
     """``plan`` refined in position space (``polish.polish``, with
-    ``optimiser.polish`` > 0) and smoothed again (``metrics.smoothed``, with
-    ``PlannerConfig.smooth``, where it stays feasible), where that is better
+    ``optimiser.polish`` > 0) and smoothed again (``metrics.smoothed`` over
+    ``polish.SMOOTH`` steps, with ``PlannerConfig.smooth`` > 0, where it
+    stays feasible), where that is better
     (``better``: its objective against the plan's) and feasible in the
     scenario's own frame too (float32 rounding of s must not make a plan at
     a limit infeasible). ``planner.plan_scenario`` and ``replan`` call it
@@ -259,7 +260,7 @@ def polished(plan: Plan, scenario: Scenario, cfg: PlannerConfig) -> Plan:
     shifted, s0 = objective.shift(scenario)
     positions, loss, u_total, ok = polish.polish(plan.positions.at[:, 0].add(-s0), shifted, cfg)
     if cfg.smooth:
-        calm = metrics.smoothed(positions, shifted, cfg.dt, cfg.smooth)
+        calm = metrics.smoothed(positions, shifted, cfg.dt, polish.SMOOTH)
         calm_ok = ok & metrics.is_feasible(calm, shifted, cfg)
         positions = jnp.where(calm_ok, calm, positions)
         u_total = jnp.where(calm_ok, potentials.u_total(calm, shifted, cfg), u_total)

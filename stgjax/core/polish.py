@@ -34,6 +34,9 @@ SPEED_RAMPS = (-1.0, -0.5, 0.5, 1.0)  # m/s^2 for RAMP seconds, then as long the
 RAMP = 2.0  # s
 LATERAL_SHIFTS = (-2.0, -1.0, 1.0, 2.0)  # m/s^2 for SHIFT seconds, then as long back
 SHIFT = 0.5  # s: a shift of a SHIFT^2 to the side (0.25 m per m/s^2), then held
+# steps the refined plan's accelerations are averaged over (``optimise.polished``): the
+# refinement's manoeuvres turn at its knots, which a 5-step average leaves rough
+SMOOTH = 9
 
 
 def candidates(horizon: int, dt: float) -> np.ndarray:
