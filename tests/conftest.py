@@ -35,10 +35,12 @@ T = np.arange(N + 1) * DT
 # Small but complete: every test that plans shares this config, so it compiles once.
 # One start, the key's draw, without the default's MFP start (test_optimiser plans
 # with it).
+# No position-space refinement (polish=0): it adds to every program's compile time;
+# test_polish plans with it.
 SMALL = stgjax.PlannerConfig(
     model=stgjax.ModelConfig(n_virtual=5, width=16, heads=2, mlp_hidden=32),
     optimiser=stgjax.OptimiserConfig(
-        start="random", iters=15, learning_rate=1e-2, starts=1, pull=0.0
+        start="random", iters=15, learning_rate=1e-2, starts=1, pull=0.0, polish=0
     ),
 )
 

@@ -11,7 +11,8 @@ from conftest import SMALL, traffic_scenario
 import stgjax
 from stgjax.core import metrics, objective, optimise, polish, potentials
 
-UNPOLISHED = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, polish=0))
+UNPOLISHED = SMALL  # (conftest's SMALL has no refinement)
+REFINED = SMALL.replace(optimiser=dataclasses.replace(SMALL.optimiser, polish=100))
 
 
 def _integrate(acc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -71,14 +72,14 @@ def test_the_objective_from_positions_is_the_rollouts():
 def test_the_refined_plan_is_never_worse_and_what_it_reports(seed):
     sc = traffic_scenario(seed)
     raw = stgjax.plan(sc, UNPOLISHED)
-    plan = stgjax.plan(sc, SMALL)
+    plan = stgjax.plan(sc, REFINED)
     assert bool(raw.feasible)
-    assert bool(plan.feasible) and bool(metrics.is_feasible(plan.positions, sc, SMALL))
+    assert bool(plan.feasible) and bool(metrics.is_feasible(plan.positions, sc, REFINED))
     assert float(plan.objective) <= float(raw.objective)
-    # what it reports is the returned positions': U_total, the kinematics, and an
-    # objective no lower than the positions' own (it is the unsmoothed iterate's)
-    np.testing.assert_allclose(plan.loss, potentials.u_total(plan.positions, sc, SMALL), rtol=1e-4)
-    np.testing.assert_allclose(plan.jerk, metrics.kinematics(plan.positions, sc, SMALL.dt)[2])
+    # what it reports is the returned positions': U_total and the kinematics
+    u_total = potentials.u_total(plan.positions, sc, REFINED)
+    np.testing.assert_allclose(plan.loss, u_total, rtol=1e-4)
+    np.testing.assert_allclose(plan.jerk, metrics.kinematics(plan.positions, sc, REFINED.dt)[2])
     # step 1 is kept (Routine 1's first reach)
     np.testing.assert_allclose(plan.positions[:2], raw.positions[:2], atol=1e-4)
 
@@ -87,16 +88,16 @@ def test_no_refinement_with_a_safety_margin():
     # the closed loop keeps a margin beyond the safe distance, which the plain
     # feasibility test of the refinement would spend: there the plan is the network's
     sc = traffic_scenario(3)
-    margin = SMALL.replace(safety_margin=1.0)
+    margin = REFINED.replace(safety_margin=1.0)
     off = UNPOLISHED.replace(safety_margin=1.0)
     np.testing.assert_array_equal(stgjax.plan(sc, margin).positions, stgjax.plan(sc, off).positions)
 
 
 def test_a_refinement_no_better_than_the_plan_is_not_taken():
     sc = traffic_scenario(3)
-    plan = stgjax.plan(sc, SMALL)
+    plan = stgjax.plan(sc, REFINED)
     worse = plan.replace(objective=jnp.float32(-jnp.inf))
-    same = optimise.polished(worse, sc, SMALL)
+    same = optimise.polished(worse, sc, REFINED)
     np.testing.assert_array_equal(same.positions, plan.positions)
 
 
@@ -109,5 +110,15 @@ def test_bad_refinement_settings_are_named(field, value):
 def test_replace_sets_k_on_the_optimiser_it_is_given():
     # iters= and optimiser= together: K lands on the given optimiser, whose other
     # fields (here polish) are kept, not on the config's own optimiser
-    cfg = SMALL.replace(iters=3, optimiser=dataclasses.replace(SMALL.optimiser, polish=0))
-    assert (cfg.optimiser.iters, cfg.optimiser.polish) == (3, 0)
+    cfg = SMALL.replace(iters=3, optimiser=dataclasses.replace(SMALL.optimiser, polish=7))
+    assert (cfg.optimiser.iters, cfg.optimiser.polish) == (3, 7)
+
+
+def test_a_refined_batch_is_a_loop_of_refined_plans():
+    # the refinement runs inside plan_batch's lax.map as inside plan: equal plans
+    scenarios = [traffic_scenario(s) for s in (3, 8)]
+    batch = stgjax.plan_batch(stgjax.stack(scenarios), REFINED, jax.random.key(0))
+    for i, sc in enumerate(scenarios):
+        one = stgjax.plan(sc, REFINED, jax.random.key(0))
+        np.testing.assert_allclose(batch.positions[i], one.positions, rtol=0, atol=1e-5)
+        assert bool(batch.feasible[i]) == bool(one.feasible)

@@ -64,7 +64,7 @@ class ModelConfig:
         for name in ("width", "heads", "layers", "mlp_hidden"):
             fields.positive(self, name)
         if self.width % self.heads:
-            raise ValueError(f"ModelConfig.width={self.width} must divide by heads={self.heads}")
+            raise ValueError(f"ModelConfig.width={self.width} is no multiple of heads={self.heads}")
         if self.logit_norm is not None:
             fields.positive(self, "logit_norm")  # or None
         fields.choice(self, "attention", ("dense", "segment"))
