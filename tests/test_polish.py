@@ -122,3 +122,23 @@ def test_a_refined_batch_is_a_loop_of_refined_plans():
         one = stgjax.plan(sc, REFINED, jax.random.key(0))
         np.testing.assert_allclose(batch.positions[i], one.positions, rtol=0, atol=1e-5)
         assert bool(batch.feasible[i]) == bool(one.feasible)
+
+
+def test_the_refinement_pays_its_own_comfort_weight(monkeypatch):
+    # polish returns the refinement's objective: the objective plus COMFORT * sum |J_k|^2
+    # over steps 2..N, worked again here from the positions it returns
+    sc = traffic_scenario(8)
+    raw = stgjax.plan(sc, UNPOLISHED)
+    shifted, s0 = objective.shift(sc)
+    positions, value, loss, u_total, _ = polish.polish(
+        raw.positions.at[:, 0].add(-s0), shifted, REFINED
+    )
+    jerk = metrics.kinematics(positions, shifted, REFINED.dt)[2]
+    np.testing.assert_allclose(loss, objective.loss_of_positions(positions, shifted, REFINED)[0])
+    np.testing.assert_allclose(value, loss + polish.COMFORT * jnp.sum(jerk[2:] ** 2), rtol=1e-5)
+    # a manoeuvre is taken only where it gains more than its jerk costs: without the
+    # weight this scene's plan is refined, at a prohibitive one it is the network's
+    monkeypatch.setattr(polish, "COMFORT", 0.0)
+    assert not np.allclose(optimise.polished(raw, sc, REFINED).positions, raw.positions)
+    monkeypatch.setattr(polish, "COMFORT", 1e6)
+    np.testing.assert_array_equal(optimise.polished(raw, sc, REFINED).positions, raw.positions)

@@ -118,7 +118,7 @@ def better_share(
     u_total: np.ndarray, feasible: np.ndarray, rival_u_total: np.ndarray, rival_feasible: np.ndarray
 ) -> float:
     """The share of scenarios (n,) where a plan beats the rival's in the
-    planner's own order (``optimise.better``): feasible where the rival's is
+    planner's own order (``metrics.better``): feasible where the rival's is
     not, or both feasible and the lower U_total. A rival's infeasible plan
     never wins on its U_total (it may be cheap because it breaks a limit)."""
     ok, rival_ok = np.asarray(feasible, bool), np.asarray(rival_feasible, bool)

@@ -66,14 +66,31 @@ def smoothed(positions: jax.Array, scenario: Scenario, dt: float, steps: int) ->
     plan's acceleration, which the mean |J| (discomfort) counts in full.
     """
     vel, acc, _ = kinematics(positions, scenario, dt)
-    reach = step_intervals(scenario.instantaneous, positions.shape[0] - 1, dt)
     h = steps // 2
     tail = jnp.concatenate([acc[2:3].repeat(h, 0), acc[2:], acc[-1:].repeat(h, 0)])
     total = jnp.cumsum(jnp.concatenate([jnp.zeros_like(tail[:1]), tail]), axis=0)
     mean = (total[steps:] - total[:-steps]) / steps  # each window's sum, one op for any width
-    acc = jnp.concatenate([acc[1:2], mean])  # (N, 2): steps 1..N
-    vel = vel[0] + jnp.cumsum(acc * reach[:, None], axis=0)
-    return jnp.concatenate([positions[:1], positions[0] + jnp.cumsum(vel * dt, axis=0)])
+    return integrated(jnp.concatenate([acc[1:2], mean]), positions[0], vel[0], scenario, dt)
+
+
+def integrated(
+    accelerations: jax.Array, start: jax.Array, speed: jax.Array, scenario: Scenario, dt: float
+) -> jax.Array:
+    """(N+1, 2) the positions [m] of a plan from its accelerations of steps
+    1..N ((N, 2) [m/s^2]), its start ((2,) [m]) and the ego's speed ((2,)
+    [m/s]): the inverse of ``kinematics`` (each step's acceleration over its
+    ``types.step_intervals`` reach, each step's mean velocity over dt)."""
+    reach = step_intervals(scenario.instantaneous, accelerations.shape[0], dt)
+    vel = speed + jnp.cumsum(accelerations * reach[:, None], axis=0)
+    return jnp.concatenate([start[None], start + jnp.cumsum(vel * dt, axis=0)])
+
+
+def better(
+    feasible: jax.Array, loss: jax.Array, than_feasible: jax.Array, than_loss: jax.Array
+) -> jax.Array:
+    """() bool: the planner's order of two plans, feasibility first, then the
+    lower loss (NaN never wins)."""
+    return (feasible & ~than_feasible) | ((feasible == than_feasible) & (loss < than_loss))
 
 
 def speeds_at_steps(positions: jax.Array, scenario: Scenario, dt: float) -> jax.Array:

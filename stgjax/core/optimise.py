@@ -4,7 +4,7 @@
 (``trained_start``, from ``stgjax.core.start``), the neutral plan
 (``neutral``, of that network or of random weights) or random weights
 drawn from ``attempt_key``; ``optimise`` takes up to K Adam steps
-(``optimiser``) from them, keeps the best iterate (``better``: feasible
+(``optimiser``) from them, keeps the best iterate (``metrics.better``: feasible
 first, then the lower objective), stops once the objective has converged
 and, with ``PlannerConfig.smooth``, returns it smoothed (``smoothed``);
 ``polished`` refines the best attempt's plan in position space
@@ -130,13 +130,6 @@ def pull_target(
     return jnp.where(on, o.pull, 0.0).astype(none.dtype), target
 
 
-def better(
-    feasible: jax.Array, loss: jax.Array, than_feasible: jax.Array, than_loss: jax.Array
-) -> jax.Array:
-    """() bool: feasibility first, then the lower loss (NaN never wins)."""
-    return (feasible & ~than_feasible) | ((feasible == than_feasible) & (loss < than_loss))
-
-
 def pick(take_new: jax.Array, new: Any, old: Any) -> Any:
     """``new`` where ``take_new`` else ``old``, leaf by leaf (same pytree structure)."""
     return jax.tree.map(lambda a, c: jnp.where(take_new, a, c), new, old)
@@ -165,7 +158,7 @@ def optimise(
     budget: jax.Array | int | None = None,
     pull: tuple[jax.Array, jax.Array] | None = None,
 ) -> Plan:
-    """Up to K Adam steps from ``params``; keeps the best iterate (``better``).
+    """Up to K Adam steps from ``params``; keeps the best iterate (``metrics.better``).
 
     ``budget``: at most this many steps (a traced () int32 <= K; default K),
     so that a warm replan's few steps and a plan's K share one program.
@@ -208,7 +201,7 @@ def optimise(
         return objective.value_and_grad(lambda p, pr: evaluate(p, it, pr), p, shifted, cfg)
 
     def keep(new: Best, old: Best) -> Best:
-        return pick(better(new.feasible, new.loss, old.feasible, old.loss), new, old)
+        return pick(metrics.better(new.feasible, new.loss, old.feasible, old.loss), new, old)
 
     def running(carry):
         it, _, _, _, _, anchor, since = carry
@@ -247,9 +240,10 @@ def polished(plan: Plan, scenario: Scenario, cfg: PlannerConfig) -> Plan:
     """``plan`` refined in position space (``polish.polish``, with
     ``optimiser.polish`` > 0) and smoothed again (``metrics.smoothed`` over
     ``polish.SMOOTH`` steps, with ``PlannerConfig.smooth`` > 0, where it
-    stays feasible), where that is better
-    (``better``: its objective against the plan's) and feasible in the
-    scenario's own frame too (float32 rounding of s must not make a plan at
+    stays feasible), where that is better (``metrics.better``: the
+    refinement's objective, the objective plus ``polish.COMFORT`` on its
+    jerk, against the plan's objective) and feasible in the scenario's own
+    frame too (float32 rounding of s must not make a plan at
     a limit infeasible). ``planner.plan_scenario`` and ``replan`` call it
     once, on the plan of the best attempt.
 
@@ -258,15 +252,12 @@ def polished(plan: Plan, scenario: Scenario, cfg: PlannerConfig) -> Plan:
     if not cfg.optimiser.polish or cfg.safety_margin:
         return plan
     shifted, s0 = objective.shift(scenario)
-    positions, loss, u_total, ok = polish.polish(plan.positions.at[:, 0].add(-s0), shifted, cfg)
-    if cfg.smooth:
-        calm = metrics.smoothed(positions, shifted, cfg.dt, polish.SMOOTH)
-        calm_ok = ok & metrics.is_feasible(calm, shifted, cfg)
-        positions = jnp.where(calm_ok, calm, positions)
-        u_total = jnp.where(calm_ok, potentials.u_total(calm, shifted, cfg), u_total)
+    refined = polish.polish(plan.positions.at[:, 0].add(-s0), shifted, cfg)
+    positions, value, loss, u_total, ok = refined
+    positions, u_total = calmed(positions, ok, u_total, shifted, cfg, polish.SMOOTH)
     positions = positions.at[:, 0].add(s0)
     ok &= metrics.is_feasible(positions, scenario, cfg)
-    take = better(ok, loss, plan.feasible, plan.objective)
+    take = metrics.better(ok, value, plan.feasible, plan.objective)
     vel, acc, jerk = metrics.kinematics(positions, scenario, cfg.dt)
     new = plan.replace(
         positions=positions, velocities=vel, accelerations=acc, jerk=jerk, loss=u_total,
@@ -275,19 +266,30 @@ def polished(plan: Plan, scenario: Scenario, cfg: PlannerConfig) -> Plan:
     return pick(take, new, plan)
 
 
-def smoothed(best: Best, scenario: Scenario, cfg: PlannerConfig) -> Best:
-    """``best`` with its positions smoothed (``metrics.smoothed``, with
-    ``cfg.smooth`` > 0) where it is feasible and stays so, and their U_total;
-    its objective stays the rollout's."""
+def calmed(
+    positions: jax.Array, feasible: jax.Array, u_total: jax.Array, scenario: Scenario,
+    cfg: PlannerConfig, steps: int,
+) -> tuple[jax.Array, jax.Array]:  # fmt: skip
+    """(positions (N+1, 2), U_total ()) of a plan smoothed over ``steps``
+    (``metrics.smoothed``, with ``cfg.smooth`` > 0) where it is feasible and
+    stays so; else the plan's own."""
     if not cfg.smooth:
-        return best
-    positions = metrics.smoothed(best.positions, scenario, cfg.dt, cfg.smooth)
-    ok = best.feasible & metrics.is_feasible(positions, scenario, cfg)
-    u_total = potentials.u_total(positions, scenario, cfg)
-    return best.replace(
-        positions=jnp.where(ok, positions, best.positions),
-        u_total=jnp.where(ok, u_total, best.u_total),
+        return positions, u_total
+    calm = metrics.smoothed(positions, scenario, cfg.dt, steps)
+    ok = feasible & metrics.is_feasible(calm, scenario, cfg)
+    return (
+        jnp.where(ok, calm, positions),
+        jnp.where(ok, potentials.u_total(calm, scenario, cfg), u_total),
     )
+
+
+def smoothed(best: Best, scenario: Scenario, cfg: PlannerConfig) -> Best:
+    """``best`` smoothed over ``cfg.smooth`` steps (``calmed``); its
+    objective stays the rollout's."""
+    positions, u_total = calmed(
+        best.positions, best.feasible, best.u_total, scenario, cfg, cfg.smooth
+    )
+    return best.replace(positions=positions, u_total=u_total)
 
 
 def _as_plan(

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stgjax.core import checks, optimise
+from stgjax.core import checks, metrics, optimise
 from stgjax.core.config import PlannerConfig
 from stgjax.core.types import Plan, Scenario
 
@@ -105,7 +105,7 @@ def plan_scenario(
         r, plan, held, start0 = carry
         new, start = attempt(r, start0)
         kept = optimise.pick(
-            optimise.better(new.feasible, new.objective, plan.feasible, plan.objective), new, plan
+            metrics.better(new.feasible, new.objective, plan.feasible, plan.objective), new, plan
         )
         held |= (r < 0) & new.feasible  # the warm plan is feasible: no plan from scratch
         start0 = optimise.pick(r == 0, start, start0)

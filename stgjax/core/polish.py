@@ -27,7 +27,7 @@ import optax
 
 from stgjax.core import metrics, objective
 from stgjax.core.config import PlannerConfig
-from stgjax.core.types import Scenario, step_intervals
+from stgjax.core.types import Scenario
 
 KNOT_SPACING = 5  # steps between the correction's knots (0.5 s at dt = 0.1 s)
 SPEED_RAMPS = (-1.0, -0.5, 0.5, 1.0)  # m/s^2 for RAMP seconds, then as long the other way
@@ -37,6 +37,11 @@ SHIFT = 0.5  # s: a shift of a SHIFT^2 to the side (0.25 m per m/s^2), then held
 # steps the refined plan's accelerations are averaged over (``optimise.polished``): the
 # refinement's manoeuvres turn at its knots, which a 5-step average leaves rough
 SMOOTH = 9
+# the refinement's own comfort weight on sum_k |J_k|^2 of steps 2..N [s^6/m^2], on top of
+# the objective's ``PlannerConfig.comfort``: a refined manoeuvre is taken only where it
+# gains more than its jerk costs at this weight (its discomfort otherwise rises in dense
+# traffic for gains of tenths)
+COMFORT = 0.02
 
 
 def candidates(horizon: int, dt: float) -> np.ndarray:
@@ -79,22 +84,23 @@ def polish(
         (``objective.shift``: s from the ego); ``scenario`` in that frame.
 
     Returns:
-      (positions (N+1, 2), objective (), U_total (), feasible ()) of the best
-      candidate's best iterate.
+      (positions (N+1, 2), the refinement's objective (), objective (),
+      U_total (), feasible ()) of the best candidate's best iterate (by the
+      refinement's objective: the plan's plus ``COMFORT`` on its jerk).
     """
     vel, acc, _ = metrics.kinematics(positions, scenario, cfg.dt)
-    reach = step_intervals(scenario.instantaneous, cfg.horizon, cfg.dt)
     hats = jnp.asarray(basis(cfg.horizon), positions.dtype)
 
     def path(x):  # the accelerations of steps 2..N (N-1, 2) -> positions (N+1, 2)
         a = jnp.concatenate([acc[1:2], x])
-        v = vel[0] + jnp.cumsum(a * reach[:, None], axis=0)
-        return jnp.concatenate([positions[:1], positions[0] + jnp.cumsum(v * cfg.dt, axis=0)])
+        return metrics.integrated(a, positions[0], vel[0], scenario, cfg.dt)
 
-    def score(x):
+    def score(x):  # the refinement's objective: the plan's, plus COMFORT on its jerk
         p = path(x)
         loss, u_total = objective.loss_of_positions(p, scenario, cfg)
-        return loss, (u_total, metrics.is_feasible(p, scenario, cfg))
+        _, _, jerk = metrics.kinematics(p, scenario, cfg.dt)
+        rough = COMFORT * jnp.sum(jerk[2:] ** 2)
+        return loss + rough, (loss, u_total, metrics.is_feasible(p, scenario, cfg))
 
     tx = optax.adam(cfg.optimiser.polish_rate)
 
@@ -103,21 +109,18 @@ def polish(
 
         def step(carry, _):
             z, state, best = carry
-            (loss, (u_total, ok)), g = grad(z)
-            take = (ok & ~best[2]) | ((ok == best[2]) & (loss < best[1]))
-            best = jax.tree.map(lambda a, b: jnp.where(take, a, b), (z, loss, ok, u_total), best)
+            (value, aux), g = grad(z)
+            take = metrics.better(aux[2], value, best[1][2], best[0])
+            best = jax.tree.map(lambda a, b: jnp.where(take, a, b), (value, aux, z), best)
             updates, state = tx.update(g, state, z)
             return (optax.apply_updates(z, updates), state, best), None
 
         z0 = jnp.zeros((hats.shape[1], 2), positions.dtype)
-        loss0, (u0, ok0) = score(start)
-        carry = (z0, tx.init(z0), (z0, loss0, ok0, u0))
-        (_, _, (z, loss, ok, u_total)), _ = jax.lax.scan(
-            step, carry, None, length=cfg.optimiser.polish
-        )
-        return start + hats @ z, loss, ok, u_total
+        carry = (z0, tx.init(z0), (*score(start), z0))
+        (_, _, (value, aux, z)), _ = jax.lax.scan(step, carry, None, length=cfg.optimiser.polish)
+        return start + hats @ z, value, aux
 
     starts = acc[2:] + jnp.asarray(candidates(cfg.horizon, cfg.dt), positions.dtype)
-    x, loss, ok, u_total = jax.vmap(refine)(starts)
-    i = jnp.where(jnp.any(ok), jnp.argmin(jnp.where(ok, loss, jnp.inf)), jnp.argmin(loss))
-    return path(x[i]), loss[i], u_total[i], ok[i]
+    x, value, (loss, u_total, ok) = jax.vmap(refine)(starts)
+    i = jnp.where(jnp.any(ok), jnp.argmin(jnp.where(ok, value, jnp.inf)), jnp.argmin(value))
+    return path(x[i]), value[i], loss[i], u_total[i], ok[i]
