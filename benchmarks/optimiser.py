@@ -21,7 +21,9 @@ to four starts; ``pull`` the start pulled toward MFP's plan
 two starts without the MFP start (the paired time ratio); ``converge`` more
 steps per start (the spread over the draws against the time); ``stop`` the
 early stop's patience and tolerance; ``lr`` Adam's learning rate (steps used
-against plan quality); ``model`` the network's size (``MODELS``).
+against plan quality); ``model`` the network's size (``MODELS``); ``refine``
+the position-space refinement's own price on jerk
+(``OptimiserConfig.polish_comfort``) and no refinement.
 Prints a Markdown table per study. ``--reference`` adds each row's gap to the
 bench's reference (``stgjax.bench.plan.reference_u``); ``--reference-floor``
 first prints that reference's own gap, and a second one's (start seeds 5-8),

@@ -90,6 +90,13 @@ def _objective(base: PlannerConfig) -> dict[str, list]:
             *((2, opt.pull, opt.pull_steps, MFPConfig(**g)) for g in PULL_GRIDS),
         )
     ]
+    studies["refine"] = [
+        (
+            f"refinement's price on jerk {w:g}" + (" (default)" if w == opt.polish_comfort else ""),
+            base.replace(optimiser=dataclasses.replace(opt, polish_comfort=w)),
+        )
+        for w in (0.0, 0.01, 0.02, 0.05, 0.1)
+    ] + [("no refinement", base.replace(optimiser=dataclasses.replace(opt, polish=0)))]
     # the default against the default when the reproducibility issue was filed
     # (two starts, no MFP start): the paired time ratio
     studies["time"] = [

@@ -101,7 +101,10 @@ def test_a_refinement_no_better_than_the_plan_is_not_taken():
     np.testing.assert_array_equal(same.positions, plan.positions)
 
 
-@pytest.mark.parametrize("field, value", [("polish", -1), ("polish", 1.5), ("polish_rate", 0.0)])
+@pytest.mark.parametrize(
+    "field, value",
+    [("polish", -1), ("polish", 1.5), ("polish_rate", 0.0), ("polish_comfort", -0.1)],
+)
 def test_bad_refinement_settings_are_named(field, value):
     with pytest.raises(ValueError, match=f"OptimiserConfig.{field}="):
         stgjax.OptimiserConfig(**{field: value})
@@ -124,21 +127,23 @@ def test_a_refined_batch_is_a_loop_of_refined_plans():
         assert bool(batch.feasible[i]) == bool(one.feasible)
 
 
-def test_the_refinement_pays_its_own_comfort_weight(monkeypatch):
-    # polish returns the refinement's objective: the objective plus COMFORT * sum |J_k|^2
-    # over steps 2..N, worked again here from the positions it returns
+def _priced(weight: float):
+    return REFINED.replace(optimiser=dataclasses.replace(REFINED.optimiser, polish_comfort=weight))
+
+
+def test_the_refinement_pays_its_own_comfort_weight():
+    # polish returns the refinement's objective: the objective plus polish_comfort *
+    # sum |J_k|^2 over steps 2..N, worked again here from the positions it returns
     sc = traffic_scenario(8)
     raw = stgjax.plan(sc, UNPOLISHED)
     shifted, s0 = objective.shift(sc)
-    positions, value, loss, u_total, _ = polish.polish(
-        raw.positions.at[:, 0].add(-s0), shifted, REFINED
-    )
+    positions, value, loss, _, _ = polish.polish(raw.positions.at[:, 0].add(-s0), shifted, REFINED)
     jerk = metrics.kinematics(positions, shifted, REFINED.dt)[2]
+    price = REFINED.optimiser.polish_comfort
     np.testing.assert_allclose(loss, objective.loss_of_positions(positions, shifted, REFINED)[0])
-    np.testing.assert_allclose(value, loss + polish.COMFORT * jnp.sum(jerk[2:] ** 2), rtol=1e-5)
+    np.testing.assert_allclose(value, loss + price * jnp.sum(jerk[2:] ** 2), rtol=1e-5)
     # a manoeuvre is taken only where it gains more than its jerk costs: without the
-    # weight this scene's plan is refined, at a prohibitive one it is the network's
-    monkeypatch.setattr(polish, "COMFORT", 0.0)
-    assert not np.allclose(optimise.polished(raw, sc, REFINED).positions, raw.positions)
-    monkeypatch.setattr(polish, "COMFORT", 1e6)
-    np.testing.assert_array_equal(optimise.polished(raw, sc, REFINED).positions, raw.positions)
+    # price this scene's plan is refined, at a prohibitive one it is the network's
+    assert not np.allclose(optimise.polished(raw, sc, _priced(0.0)).positions, raw.positions)
+    same = optimise.polished(raw, sc, _priced(1e6)).positions
+    np.testing.assert_array_equal(same, raw.positions)

@@ -174,6 +174,8 @@ class OptimiserConfig:
       polish, polish_rate: the best attempt's plan is then refined in position
         space (``stgjax.core.polish``): this many Adam steps at this rate
         [m/s^2] from each of 9 candidate manoeuvres; 0 (or a ``safety_margin``): none.
+      polish_comfort: the refinement's own price on sum_k |J_k|^2 over steps
+        2..N [s^6/m^2], on top of the objective's: a manoeuvre must gain more.
     """
 
     start: Literal["trained", "random"] = "trained"
@@ -191,6 +193,7 @@ class OptimiserConfig:
     tol: float = 1e-3
     polish: int = 100
     polish_rate: float = 0.05
+    polish_comfort: float = 0.02
 
     def __post_init__(self):
         for name in ("iters", "patience", "pull_steps", "starts", "restarts", "polish"):
@@ -212,7 +215,8 @@ class OptimiserConfig:
             )
         for name in ("learning_rate", "clip_norm", "polish_rate"):
             fields.positive(self, name)
-        fields.positive(self, "tol", minimum=0.0)
+        for name in ("tol", "polish_comfort"):
+            fields.positive(self, name, minimum=0.0)
         if isinstance(self.pull, bool) or not isinstance(self.pull, numbers.Real):
             raise ValueError(f"OptimiserConfig.pull={self.pull!r} must be a float >= 0")
         fields.positive(self, "pull", minimum=0.0)
@@ -381,13 +385,8 @@ class PlannerConfig:
 NUMBERS = (
     *(f"potential.{f.name}" for f in dataclasses.fields(PotentialConfig)),
     *(f"tolerance.{f.name}" for f in dataclasses.fields(Tolerance)),
-    "optimiser.learning_rate",
-    "optimiser.clip_norm",
-    "optimiser.tol",
-    "comfort",
-    "path_weight",
-    "lane_weight",
-    "edge_weight",
+    *(f"optimiser.{name}" for name in ("learning_rate", "clip_norm", "tol")),
+    *("comfort", "path_weight", "lane_weight", "edge_weight"),
 )
 
 

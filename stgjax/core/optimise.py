@@ -241,9 +241,9 @@ def polished(plan: Plan, scenario: Scenario, cfg: PlannerConfig) -> Plan:
     ``optimiser.polish`` > 0) and smoothed again (``metrics.smoothed`` over
     ``polish.SMOOTH`` steps, with ``PlannerConfig.smooth`` > 0, where it
     stays feasible), where that is better (``metrics.better``: the
-    refinement's objective, the objective plus ``polish.COMFORT`` on its
-    jerk, against the plan's objective) and feasible in the scenario's own
-    frame too (float32 rounding of s must not make a plan at
+    refinement's objective, the objective plus ``optimiser.polish_comfort``
+    on its jerk, against the plan's objective) and feasible in the
+    scenario's own frame too (float32 rounding of s must not make a plan at
     a limit infeasible). ``planner.plan_scenario`` and ``replan`` call it
     once, on the plan of the best attempt.
 

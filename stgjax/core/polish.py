@@ -9,13 +9,16 @@ accelerations after step 1 (step 1, Routine 1's first reach, is kept, as
 ``metrics.smoothed`` keeps it), adds each of ``candidates`` (the plan
 itself, speed ramps either way, lateral shifts either way), and runs Adam
 on a piecewise-linear correction of those accelerations (``basis``: knots
-every ``KNOT_SPACING`` steps) from each, on the rollout's objective
-computed from the positions (``objective.loss_of_positions``). Each
+every ``KNOT_SPACING`` steps) from each, on the refinement's objective:
+the rollout's, computed from the positions
+(``objective.loss_of_positions``), plus ``OptimiserConfig.polish_comfort``
+on the jerk of steps 2..N (without it the refinement buys gains of tenths
+with manoeuvres whose jerk the objective prices at hundredths). Each
 candidate keeps its best iterate (feasible first, then the lower
-objective) and the best candidate is returned; the plan itself is the
-first candidate's start, so the result is never worse than it. Every
-iterate is checked by ``metrics.is_feasible``: nothing here is feasible by
-construction.
+refinement's objective) and the best candidate is returned; the plan itself
+is the first candidate's start, so the result is never worse than it by
+that objective. Every iterate is checked by ``metrics.is_feasible``:
+nothing here is feasible by construction.
 """
 
 from __future__ import annotations
@@ -37,11 +40,6 @@ SHIFT = 0.5  # s: a shift of a SHIFT^2 to the side (0.25 m per m/s^2), then held
 # steps the refined plan's accelerations are averaged over (``optimise.polished``): the
 # refinement's manoeuvres turn at its knots, which a 5-step average leaves rough
 SMOOTH = 9
-# the refinement's own comfort weight on sum_k |J_k|^2 of steps 2..N [s^6/m^2], on top of
-# the objective's ``PlannerConfig.comfort``: a refined manoeuvre is taken only where it
-# gains more than its jerk costs at this weight (its discomfort otherwise rises in dense
-# traffic for gains of tenths)
-COMFORT = 0.02
 
 
 def candidates(horizon: int, dt: float) -> np.ndarray:
@@ -86,7 +84,7 @@ def polish(
     Returns:
       (positions (N+1, 2), the refinement's objective (), objective (),
       U_total (), feasible ()) of the best candidate's best iterate (by the
-      refinement's objective: the plan's plus ``COMFORT`` on its jerk).
+      refinement's objective: the plan's plus ``polish_comfort`` on its jerk).
     """
     vel, acc, _ = metrics.kinematics(positions, scenario, cfg.dt)
     hats = jnp.asarray(basis(cfg.horizon), positions.dtype)
@@ -95,11 +93,11 @@ def polish(
         a = jnp.concatenate([acc[1:2], x])
         return metrics.integrated(a, positions[0], vel[0], scenario, cfg.dt)
 
-    def score(x):  # the refinement's objective: the plan's, plus COMFORT on its jerk
+    def score(x):  # the refinement's objective: the plan's, plus a price on its jerk
         p = path(x)
         loss, u_total = objective.loss_of_positions(p, scenario, cfg)
         _, _, jerk = metrics.kinematics(p, scenario, cfg.dt)
-        rough = COMFORT * jnp.sum(jerk[2:] ** 2)
+        rough = cfg.optimiser.polish_comfort * jnp.sum(jerk[2:] ** 2)
         return loss + rough, (loss, u_total, metrics.is_feasible(p, scenario, cfg))
 
     tx = optax.adam(cfg.optimiser.polish_rate)
