@@ -87,10 +87,11 @@ def test_the_refined_plan_is_never_worse_and_what_it_reports(seed):
 def test_no_refinement_with_a_safety_margin():
     # the closed loop keeps a margin beyond the safe distance, which the plain
     # feasibility test of the refinement would spend: there the plan is the network's
+    # (the plan given back as it is, where without the margin this scene's is refined)
     sc = traffic_scenario(3)
-    margin = REFINED.replace(safety_margin=1.0)
-    off = UNPOLISHED.replace(safety_margin=1.0)
-    np.testing.assert_array_equal(stgjax.plan(sc, margin).positions, stgjax.plan(sc, off).positions)
+    raw = stgjax.plan(sc, UNPOLISHED)
+    assert optimise.polished(raw, sc, REFINED.replace(safety_margin=1.0)) is raw
+    assert not np.allclose(optimise.polished(raw, sc, REFINED).positions, raw.positions)
 
 
 def test_a_refinement_no_better_than_the_plan_is_not_taken():
