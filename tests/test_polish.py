@@ -63,7 +63,7 @@ def test_the_objective_from_positions_is_the_rollouts():
     sc, _ = objective.shift(traffic_scenario(5))
     params, _ = optimise.init_params(sc, SMALL, jax.random.key(1))
     out = objective.rollout(params, sc, SMALL)
-    loss, u_total = objective.loss_of_positions(out.positions, sc, SMALL)
+    loss, u_total, _ = objective.loss_of_positions(out.positions, sc, SMALL)
     np.testing.assert_allclose(u_total, out.u_total, rtol=1e-5)
     np.testing.assert_allclose(loss, out.loss, rtol=1e-5)
 

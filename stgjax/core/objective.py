@@ -144,15 +144,15 @@ def with_penalties(
 
 def loss_of_positions(
     positions: jax.Array, scenario: Scenario, cfg: PlannerConfig
-) -> tuple[jax.Array, jax.Array]:
-    """(objective (), U_total ()) of a plan given by its positions (N+1, 2)
-    [m]: the rollout's ``loss`` and ``u_total`` recomputed from them
-    (Routine 1 from the plan's own states, ``potentials.u_total``; the
-    jerk by ``metrics.kinematics``), equal to the rollout's for its own
-    positions without ``safety_margin``."""
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(objective (), U_total (), jerk (N+1, 2) [m/s^3]) of a plan given by
+    its positions (N+1, 2) [m]: the rollout's ``loss`` and ``u_total``
+    recomputed from them (Routine 1 from the plan's own states,
+    ``potentials.u_total``; the jerk by ``metrics.kinematics``), equal to the
+    rollout's for its own positions without ``safety_margin``."""
     u_total = potentials.u_total(positions, scenario, cfg)
     _, _, jerk = metrics.kinematics(positions, scenario, cfg.dt)
-    return with_penalties(u_total, positions[1:, 1], jerk[1:], scenario, cfg), u_total
+    return with_penalties(u_total, positions[1:, 1], jerk[1:], scenario, cfg), u_total, jerk
 
 
 def lane_offset(d: jax.Array, scenario: Scenario) -> jax.Array:

@@ -252,8 +252,9 @@ def polished(plan: Plan, scenario: Scenario, cfg: PlannerConfig) -> Plan:
     if not cfg.optimiser.polish or cfg.safety_margin:
         return plan
     shifted, s0 = objective.shift(scenario)
-    refined = polish.polish(plan.positions.at[:, 0].add(-s0), shifted, cfg)
-    positions, value, loss, u_total, ok = refined
+    positions, value, loss, u_total, ok = polish.polish(
+        plan.positions.at[:, 0].add(-s0), shifted, cfg
+    )
     positions, u_total = calmed(positions, ok, u_total, shifted, cfg, polish.SMOOTH)
     positions = positions.at[:, 0].add(s0)
     ok &= metrics.is_feasible(positions, scenario, cfg)

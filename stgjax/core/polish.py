@@ -95,8 +95,7 @@ def polish(
 
     def score(x):  # the refinement's objective: the plan's, plus a price on its jerk
         p = path(x)
-        loss, u_total = objective.loss_of_positions(p, scenario, cfg)
-        _, _, jerk = metrics.kinematics(p, scenario, cfg.dt)
+        loss, u_total, jerk = objective.loss_of_positions(p, scenario, cfg)
         rough = cfg.optimiser.polish_comfort * jnp.sum(jerk[2:] ** 2)
         return loss + rough, (loss, u_total, metrics.is_feasible(p, scenario, cfg))
 
